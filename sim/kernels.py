@@ -1,0 +1,612 @@
+"""Warp kernels of the batched XPBD tissue solver.
+
+Every kernel is launched over ``(W, n)``: ``w, i = wp.tid()`` is (world, element). Material arrays
+are indexed by ``w % P`` (one set for all worlds, or one per world). Arguments are grouped as
+``# Model:`` (static), ``# Data in:`` / ``# Data out:`` (per-world state), ``# Params:`` (scalars).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+@wp.func
+def lame_parameters(youngs: float, poisson: float):
+    """Lame parameters from E (Pa) and nu (eq. 5): mu = E / (2 (1 + nu)), lambda = E nu / ((1 + nu)(1 - 2 nu))."""
+    mu = youngs / (2.0 * (1.0 + poisson))
+    lam = youngs * poisson / ((1.0 + poisson) * (1.0 - 2.0 * poisson))
+    return mu, lam
+
+
+@wp.func
+def deformation_gradient(
+    x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3, rest_inv: wp.mat33
+) -> wp.mat33:
+    """F = Ds Dm^-1 with Ds = [x1 - x0, x2 - x0, x3 - x0] (columns)."""
+    ds = wp.matrix_from_cols(x1 - x0, x2 - x0, x3 - x0)
+    return ds @ rest_inv
+
+
+@wp.func
+def cofactor(f: wp.mat33) -> wp.mat33:
+    """cof(F) = d det(F) / dF: columns f1 x f2, f2 x f0, f0 x f1 (f_k the columns of F)."""
+    c0 = wp.vec3(f[0, 0], f[1, 0], f[2, 0])
+    c1 = wp.vec3(f[0, 1], f[1, 1], f[2, 1])
+    c2 = wp.vec3(f[0, 2], f[1, 2], f[2, 2])
+    return wp.matrix_from_cols(wp.cross(c1, c2), wp.cross(c2, c0), wp.cross(c0, c1))
+
+
+@wp.func
+def project_constraint(
+    dcdf: wp.mat33,
+    c: float,
+    alpha_tilde: float,
+    lam: float,
+    rest_inv: wp.mat33,
+    w0: float,
+    w1: float,
+    w2: float,
+    w3: float,
+):
+    """One XPBD projection of a scalar tet constraint C(F).
+
+    grad_i C = (dC/dF) Dm^-T e_i for i = 1..3, grad_0 C = -(grad_1 + grad_2 + grad_3)
+    dlambda = (-C - alpha~ lambda) / (sum_i w_i |grad_i C|^2 + alpha~),   dx_i = w_i grad_i C dlambda
+    Returns (dx0, dx1, dx2, dx3, dlambda).
+    """
+    h = dcdf @ wp.transpose(rest_inv)
+    g1 = wp.vec3(h[0, 0], h[1, 0], h[2, 0])
+    g2 = wp.vec3(h[0, 1], h[1, 1], h[2, 1])
+    g3 = wp.vec3(h[0, 2], h[1, 2], h[2, 2])
+    g0 = -(g1 + g2 + g3)
+    denom = (
+        w0 * wp.dot(g0, g0) + w1 * wp.dot(g1, g1) + w2 * wp.dot(g2, g2) + w3 * wp.dot(g3, g3) + alpha_tilde
+    )
+    dlam = 0.0
+    if denom > 1.0e-20:
+        dlam = (-c - alpha_tilde * lam) / denom
+    return g0 * (w0 * dlam), g1 * (w1 * dlam), g2 * (w2 * dlam), g3 * (w3 * dlam), dlam
+
+
+@wp.func
+def corotated_tet_corrections(
+    x0: wp.vec3,
+    x1: wp.vec3,
+    x2: wp.vec3,
+    x3: wp.vec3,
+    w0: float,
+    w1: float,
+    w2: float,
+    w3: float,
+    rest_inv: wp.mat33,
+    volume: float,
+    mu: float,
+    lam: float,
+    inv_h2: float,
+    lambdas: wp.vec2,
+):
+    """Fixed-corotated energy (eq. 4) psi = mu |F - R|^2 + lambda/2 (det F - 1)^2 as two XPBD constraints.
+
+    Deviatoric:  C_D = |F - R|_F,  dC_D/dF = (F - R) / C_D  (the R-derivative term vanishes),
+                 energy V mu C_D^2 = C_D^2 / (2 alpha_D)  =>  alpha_D = 1 / (2 mu V).
+    Hydrostatic: C_H = det F - 1,  dC_H/dF = cof(F),
+                 energy V lambda/2 C_H^2  =>  alpha_H = 1 / (lambda V).
+    alpha~ = alpha / h^2. R = U V^T from the SVD, U, V proper rotations; an inverted element has
+    sigma_2 < 0, so C_D and C_H both push it back to positive volume.
+    The two are solved in sequence (deviatoric first), the second seeing the first's update.
+    Returns (dx0, dx1, dx2, dx3, new lambdas).
+    """
+    # deviatoric
+    f = deformation_gradient(x0, x1, x2, x3, rest_inv)
+    u = wp.mat33()
+    sigma = wp.vec3()
+    v = wp.mat33()
+    wp.svd3(f, u, sigma, v)
+    r = u @ wp.transpose(v)
+    c_dev = wp.sqrt(
+        (sigma[0] - 1.0) * (sigma[0] - 1.0) + (sigma[1] - 1.0) * (sigma[1] - 1.0) + (sigma[2] - 1.0) * (sigma[2] - 1.0)
+    )
+    d0 = wp.vec3()
+    d1 = wp.vec3()
+    d2 = wp.vec3()
+    d3 = wp.vec3()
+    lam_dev = lambdas[0]
+    if c_dev > 1.0e-9:
+        alpha_dev = inv_h2 / (2.0 * mu * volume)
+        d0, d1, d2, d3, dl = project_constraint(
+            (f - r) / c_dev, c_dev, alpha_dev, lam_dev, rest_inv, w0, w1, w2, w3
+        )
+        lam_dev = lam_dev + dl
+    # hydrostatic, from the updated positions
+    f = deformation_gradient(x0 + d0, x1 + d1, x2 + d2, x3 + d3, rest_inv)
+    c_vol = wp.determinant(f) - 1.0
+    alpha_vol = inv_h2 / (lam * volume)
+    e0, e1, e2, e3, dlv = project_constraint(cofactor(f), c_vol, alpha_vol, lambdas[1], rest_inv, w0, w1, w2, w3)
+    return d0 + e0, d1 + e1, d2 + e2, d3 + e3, wp.vec2(lam_dev, lambdas[1] + dlv)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Element operations. Each works on one (world, element) and is shared by the parallel kernels (one
+# thread per element, GPU) and the serial per-world kernel (one thread per world, CPU).
+# ---------------------------------------------------------------------------------------------------
+
+
+@wp.func
+def predict_node(
+    w: int,
+    i: int,
+    # Model:
+    inv_mass: wp.array(dtype=float),
+    damping: wp.array(dtype=float),
+    gravity: wp.vec3,
+    h: float,
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    v: wp.array2d(dtype=wp.vec3),
+    x_prev: wp.array2d(dtype=wp.vec3),
+):
+    """Predict x~ = x + h v with v <- v / (1 + c h) + h g.
+
+    Implicit velocity damping at rate c (1/s); gravity is added after damping so that the static
+    equilibrium does not depend on c.
+    """
+    xi = x[w, i]
+    x_prev[w, i] = xi
+    if inv_mass[i] > 0.0:
+        c = damping[w % damping.shape[0]]
+        vi = v[w, i] / (1.0 + c * h) + gravity * h
+        x[w, i] = xi + vi * h
+
+
+@wp.func
+def place_grasped_node(
+    w: int,
+    k: int,
+    # Model:
+    grasp_node: wp.array(dtype=int),
+    grasp_gripper: wp.array(dtype=int),
+    grasp_offset: wp.array(dtype=wp.vec3),
+    # Data in:
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    gripper_end: wp.array2d(dtype=wp.vec3),
+    blend: float,
+    # Data out:
+    x: wp.array2d(dtype=wp.vec3),
+):
+    """Soft-rigid grasp (eq. 7 with R = I): x_s = p(t) + a, with p(t) moving linearly over the control step."""
+    g = grasp_gripper[k]
+    p = gripper_start[w, g] + (gripper_end[w, g] - gripper_start[w, g]) * blend
+    x[w, grasp_node[k]] = p + grasp_offset[k]
+
+
+@wp.func
+def solve_tet(
+    w: int,
+    t: int,
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    inv_h2: float,
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    lambdas: wp.array2d(dtype=wp.vec2),
+):
+    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once."""
+    i0 = tets[t, 0]
+    i1 = tets[t, 1]
+    i2 = tets[t, 2]
+    i3 = tets[t, 3]
+    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
+    d0, d1, d2, d3, lnew = corotated_tet_corrections(
+        x[w, i0], x[w, i1], x[w, i2], x[w, i3],
+        inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3],
+        rest_inv[t], volume[t], mu, lam, inv_h2, lambdas[w, t],
+    )  # fmt: skip
+    x[w, i0] = x[w, i0] + d0
+    x[w, i1] = x[w, i1] + d1
+    x[w, i2] = x[w, i2] + d2
+    x[w, i3] = x[w, i3] + d3
+    lambdas[w, t] = lnew
+
+
+@wp.func
+def solve_attachment(
+    w: int,
+    a: int,
+    # Model:
+    nodes_a: wp.array2d(dtype=int),
+    weights_a: wp.array(dtype=wp.vec4),
+    nodes_b: wp.array2d(dtype=int),
+    weights_b: wp.array(dtype=wp.vec4),
+    inv_mass: wp.array(dtype=float),
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+):
+    """Soft-soft attachment (eq. 6), hard: C = sum_i alpha_i v_i - sum_i beta_i w_i = 0 (vector).
+
+    grad_{v_i} C = alpha_i I, grad_{w_i} C = -beta_i I, so with
+    s = sum alpha_i^2 m_vi^-1 + sum beta_i^2 m_wi^-1:  v_i -= m_vi^-1 alpha_i C / s,  w_i += m_wi^-1 beta_i C / s.
+    """
+    wa = weights_a[a]
+    wb = weights_b[a]
+    xa = wp.vec3()
+    xb = wp.vec3()
+    s = 0.0
+    for k in range(4):
+        xa += x[w, nodes_a[a, k]] * wa[k]
+        xb += x[w, nodes_b[a, k]] * wb[k]
+        s += wa[k] * wa[k] * inv_mass[nodes_a[a, k]] + wb[k] * wb[k] * inv_mass[nodes_b[a, k]]
+    if s > 0.0:
+        c = (xa - xb) / s
+        for k in range(4):
+            na = nodes_a[a, k]
+            nb = nodes_b[a, k]
+            x[w, na] = x[w, na] - c * (inv_mass[na] * wa[k])
+            x[w, nb] = x[w, nb] + c * (inv_mass[nb] * wb[k])
+
+
+@wp.func
+def contact_node(
+    w: int,
+    i: int,
+    # Model:
+    inv_mass: wp.array(dtype=float),
+    height: float,
+    friction: float,
+    # Data in:
+    x_prev: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+):
+    """Unilateral plane contact z >= height with position-based Coulomb friction.
+
+    Penetration d = height - z is removed along +z; tangential motion over the substep is cancelled
+    when shorter than friction * d (static), else shortened by friction * d (kinetic).
+    """
+    xi = x[w, i]
+    if inv_mass[i] > 0.0 and xi[2] < height:
+        d = height - xi[2]
+        xi = wp.vec3(xi[0], xi[1], height)
+        if friction > 0.0:
+            p = x_prev[w, i]
+            tangent = wp.vec3(xi[0] - p[0], xi[1] - p[1], 0.0)
+            slip = wp.length(tangent)
+            limit = friction * d
+            if slip <= limit:
+                xi = wp.vec3(p[0], p[1], height)
+            else:
+                xi = xi - tangent * (limit / slip)
+        x[w, i] = xi
+
+
+# ---------------------------------------------------------------------------------------------------
+# Parallel kernels: one thread per (world, element).
+# ---------------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def integrate_nodes(
+    # Model:
+    inv_mass: wp.array(dtype=float),
+    damping: wp.array(dtype=float),
+    gravity: wp.vec3,
+    # Params:
+    h: float,
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    v: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    x_prev: wp.array2d(dtype=wp.vec3),
+):
+    w, i = wp.tid()
+    predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
+
+
+@wp.kernel
+def place_grasped_nodes(
+    # Model:
+    grasp_node: wp.array(dtype=int),
+    grasp_gripper: wp.array(dtype=int),
+    grasp_offset: wp.array(dtype=wp.vec3),
+    # Data in:
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    gripper_end: wp.array2d(dtype=wp.vec3),
+    # Params:
+    blend: float,
+    # Data out:
+    x: wp.array2d(dtype=wp.vec3),
+):
+    w, k = wp.tid()
+    place_grasped_node(w, k, grasp_node, grasp_gripper, grasp_offset, gripper_start, gripper_end, blend, x)
+
+
+@wp.kernel
+def solve_tetrahedra_gauss_seidel(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    # Params:
+    tet_offset: int,
+    inv_h2: float,
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    lambdas: wp.array2d(dtype=wp.vec2),
+):
+    """One colour of a Gauss-Seidel sweep: tets of a colour share no node, so updates do not race."""
+    w, j = wp.tid()
+    solve_tet(w, tet_offset + j, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas)
+
+
+@wp.kernel
+def solve_tetrahedra_jacobi(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    # Params:
+    inv_h2: float,
+    # Data in:
+    x: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    lambdas: wp.array2d(dtype=wp.vec2),
+    delta: wp.array2d(dtype=wp.vec3),
+):
+    """Jacobi sweep: every tet projects from the same positions; corrections are summed into ``delta``."""
+    w, t = wp.tid()
+    i0 = tets[t, 0]
+    i1 = tets[t, 1]
+    i2 = tets[t, 2]
+    i3 = tets[t, 3]
+    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
+    d0, d1, d2, d3, lnew = corotated_tet_corrections(
+        x[w, i0], x[w, i1], x[w, i2], x[w, i3],
+        inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3],
+        rest_inv[t], volume[t], mu, lam, inv_h2, lambdas[w, t],
+    )  # fmt: skip
+    wp.atomic_add(delta, w, i0, d0)
+    wp.atomic_add(delta, w, i1, d1)
+    wp.atomic_add(delta, w, i2, d2)
+    wp.atomic_add(delta, w, i3, d3)
+    lambdas[w, t] = lnew
+
+
+@wp.kernel
+def apply_jacobi(
+    # Model:
+    node_constraint_count: wp.array(dtype=float),
+    # Params:
+    relaxation: float,
+    # Data in/out:
+    delta: wp.array2d(dtype=wp.vec3),
+    x: wp.array2d(dtype=wp.vec3),
+):
+    """x_i += omega / n_i sum_j dx_ij (averaged, relaxed Jacobi; Macklin et al. 2014), then clear delta."""
+    w, i = wp.tid()
+    n = node_constraint_count[i]
+    if n > 0.0:
+        x[w, i] = x[w, i] + delta[w, i] * (relaxation / n)
+    delta[w, i] = wp.vec3()
+
+
+@wp.kernel
+def solve_attachments(
+    # Model:
+    nodes_a: wp.array2d(dtype=int),
+    weights_a: wp.array(dtype=wp.vec4),
+    nodes_b: wp.array2d(dtype=int),
+    weights_b: wp.array(dtype=wp.vec4),
+    inv_mass: wp.array(dtype=float),
+    # Params:
+    attach_offset: int,
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+):
+    """One colour of attachments (no shared nodes within a colour)."""
+    w, j = wp.tid()
+    solve_attachment(w, attach_offset + j, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
+
+
+@wp.kernel
+def support_contact(
+    # Model:
+    inv_mass: wp.array(dtype=float),
+    height: float,
+    friction: float,
+    # Data in:
+    x_prev: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+):
+    w, i = wp.tid()
+    contact_node(w, i, inv_mass, height, friction, x_prev, x)
+
+
+@wp.kernel
+def update_velocities(
+    # Params:
+    inv_h: float,
+    # Data in:
+    x: wp.array2d(dtype=wp.vec3),
+    x_prev: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    v: wp.array2d(dtype=wp.vec3),
+):
+    """v = (x - x_prev) / h."""
+    w, i = wp.tid()
+    v[w, i] = (x[w, i] - x_prev[w, i]) * inv_h
+
+
+# ---------------------------------------------------------------------------------------------------
+# Serial kernel: one thread per world runs a whole control step. Warp's CPU backend runs a launch on
+# one thread anyway, so this removes the per-colour launch overhead; the order of tet projections is
+# the colour order, so it computes exactly what the parallel colour-by-colour launches compute.
+# ---------------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def step_worlds_serial(
+    # Model:
+    inv_mass: wp.array(dtype=float),
+    damping: wp.array(dtype=float),
+    gravity: wp.vec3,
+    grasp_node: wp.array(dtype=int),
+    grasp_gripper: wp.array(dtype=int),
+    grasp_offset: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    nodes_a: wp.array2d(dtype=int),
+    weights_a: wp.array(dtype=wp.vec4),
+    nodes_b: wp.array2d(dtype=int),
+    weights_b: wp.array(dtype=wp.vec4),
+    support_height: float,
+    support_friction: float,
+    use_support: int,
+    # Params:
+    h: float,
+    substeps: int,
+    iterations: int,
+    # Data in:
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    gripper_end: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    v: wp.array2d(dtype=wp.vec3),
+    x_prev: wp.array2d(dtype=wp.vec3),
+    lambdas: wp.array2d(dtype=wp.vec2),
+):
+    w = wp.tid()
+    num_nodes = x.shape[1]
+    num_tets = tets.shape[0]
+    inv_h2 = 1.0 / (h * h)
+    for sub in range(substeps):
+        for i in range(num_nodes):
+            predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
+        blend = float(sub + 1) / float(substeps)
+        for k in range(grasp_node.shape[0]):
+            place_grasped_node(w, k, grasp_node, grasp_gripper, grasp_offset, gripper_start, gripper_end, blend, x)
+        for t in range(num_tets):
+            lambdas[w, t] = wp.vec2()
+        for _it in range(iterations):
+            for t in range(num_tets):
+                solve_tet(w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas)
+            for a in range(nodes_a.shape[0]):
+                solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
+            if use_support != 0:
+                for i in range(num_nodes):
+                    contact_node(w, i, inv_mass, support_height, support_friction, x_prev, x)
+        for i in range(num_nodes):
+            v[w, i] = (x[w, i] - x_prev[w, i]) / h
+
+
+@wp.kernel
+def tet_strain_and_forces(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    # Data in:
+    x: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    max_strain: wp.array2d(dtype=float),
+    node_force: wp.array2d(dtype=wp.vec3),
+):
+    """Per-tet maximum principal (logarithmic, 'true') strain ln(sigma_max), and elastic nodal forces.
+
+    First Piola stress of eq. (4): P = 2 mu (F - R) + lambda (det F - 1) cof(F).
+    Nodal forces f_i = -V P Dm^-T e_i (i = 1..3), f_0 = -(f_1 + f_2 + f_3), summed into ``node_force``.
+    """
+    w, t = wp.tid()
+    i0 = tets[t, 0]
+    i1 = tets[t, 1]
+    i2 = tets[t, 2]
+    i3 = tets[t, 3]
+    rinv = rest_inv[t]
+    f = deformation_gradient(x[w, i0], x[w, i1], x[w, i2], x[w, i3], rinv)
+    u = wp.mat33()
+    sigma = wp.vec3()
+    v = wp.mat33()
+    wp.svd3(f, u, sigma, v)
+    max_strain[w, t] = wp.log(wp.max(sigma[0], 1.0e-6))
+    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
+    stress = (f - u @ wp.transpose(v)) * (2.0 * mu) + cofactor(f) * (lam * (wp.determinant(f) - 1.0))
+    h = stress @ wp.transpose(rinv) * (-volume[t])
+    f1 = wp.vec3(h[0, 0], h[1, 0], h[2, 0])
+    f2 = wp.vec3(h[0, 1], h[1, 1], h[2, 1])
+    f3 = wp.vec3(h[0, 2], h[1, 2], h[2, 2])
+    wp.atomic_add(node_force, w, i0, -(f1 + f2 + f3))
+    wp.atomic_add(node_force, w, i1, f1)
+    wp.atomic_add(node_force, w, i2, f2)
+    wp.atomic_add(node_force, w, i3, f3)
+
+
+@wp.kernel
+def gripper_reaction(
+    # Model:
+    grasp_node: wp.array(dtype=int),
+    grasp_gripper: wp.array(dtype=int),
+    node_mass: wp.array(dtype=float),
+    gravity: wp.vec3,
+    # Data in:
+    node_force: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    gripper_force: wp.array2d(dtype=wp.vec3),
+):
+    """Force of the tissue on each gripper, N: quasi-static balance of the grasped nodes,
+    F_tissue->gripper = sum_k (f_elastic,k + m_k g)."""
+    w, k = wp.tid()
+    n = grasp_node[k]
+    wp.atomic_add(gripper_force, w, grasp_gripper[k], node_force[w, n] + gravity * node_mass[n])
+
+
+@wp.kernel
+def broadcast_world(
+    # Data in:
+    src: wp.array2d(dtype=wp.vec3),
+    src_world: int,
+    # Data out:
+    dst: wp.array2d(dtype=wp.vec3),
+):
+    """dst[w, i] = src[src_world, i] for every world w (the MPPI reset, on the device)."""
+    w, i = wp.tid()
+    dst[w, i] = src[src_world, i]
+
+
+@wp.kernel
+def embedded_points(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    point_tet: wp.array(dtype=int),
+    point_weights: wp.array(dtype=wp.vec4),
+    # Data in:
+    x: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    out: wp.array2d(dtype=wp.vec3),
+):
+    """Positions of material points embedded in tets: y = sum_k beta_k x[tet_k] (barycentric)."""
+    w, p = wp.tid()
+    t = point_tet[p]
+    b = point_weights[p]
+    out[w, p] = (
+        x[w, tets[t, 0]] * b[0] + x[w, tets[t, 1]] * b[1] + x[w, tets[t, 2]] * b[2] + x[w, tets[t, 3]] * b[3]
+    )

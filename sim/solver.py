@@ -1,0 +1,230 @@
+"""The batched XPBD solver: one ``step(state_in, state_out, control, dt)`` advances all worlds.
+
+Scheme (PhysX 5 style, "many substeps, few iterations"): each control step of length ``dt`` is cut
+into ``substeps`` substeps of ``h = dt / substeps``; each substep predicts positions, places the
+grasped nodes on the moving grippers, runs ``iterations`` sweeps of the tet, attachment and contact
+constraints, and derives velocities from the position change (XPBD, Macklin et al. 2016).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from sim import kernels
+from sim.types import Control, Model, State
+
+SOLVER_METHODS = ("gauss_seidel", "jacobi")
+
+
+@dataclass
+class _Scratch:
+    """Per-world-count work buffers."""
+
+    x_prev: wp.array  # (W, N) vec3
+    lambdas: wp.array  # (W, T) vec2
+    delta: wp.array  # (W, N) vec3 (Jacobi only)
+    gripper_start: wp.array  # (W, G) vec3
+    max_strain: wp.array  # (W, T) float
+    node_force: wp.array  # (W, N) vec3
+    gripper_force: wp.array  # (W, G) vec3
+
+
+class XPBDSolver:
+    """Batched XPBD for fixed-corotated tetrahedra (eq. 4) with grasp, attachment and support constraints.
+
+    Args:
+        model: the static scene.
+        substeps: substeps per control step.
+        iterations: constraint sweeps per substep.
+        method: ``"gauss_seidel"`` (graph-coloured, default) or ``"jacobi"`` (averaged, relaxed).
+        relaxation: Jacobi over-relaxation factor omega (ignored by Gauss-Seidel).
+        schedule: ``"serial"`` (one thread per world runs the whole step: no launch overhead, the
+            default on CPU) or ``"parallel"`` (one thread per element and colour, the default on
+            CUDA). Both give the same Gauss-Seidel order; Jacobi is always parallel.
+    """
+
+    def __init__(
+        self,
+        model: Model,
+        *,
+        substeps: int = 10,
+        iterations: int = 2,
+        method: str = "gauss_seidel",
+        relaxation: float = 1.0,
+        schedule: str | None = None,
+    ) -> None:
+        if method not in SOLVER_METHODS:
+            raise ValueError(f"solver method {method!r} is not one of {SOLVER_METHODS}")
+        if substeps < 1 or iterations < 1:
+            raise ValueError("substeps and iterations must be >= 1")
+        self.model = model
+        self.substeps = int(substeps)
+        self.iterations = int(iterations)
+        self.method = method
+        self.relaxation = float(relaxation)
+        if schedule is None:
+            schedule = "serial" if wp.get_device(model.device).is_cpu and method == "gauss_seidel" else "parallel"
+        if schedule not in ("serial", "parallel") or (schedule == "serial" and method != "gauss_seidel"):
+            raise ValueError(f"schedule {schedule!r} not available with method {method!r}")
+        self.schedule = schedule
+        self._scratch: dict[int, _Scratch] = {}
+        self._gravity = wp.vec3(*model.gravity)
+        counts = np.bincount(model.tets_np.ravel(), minlength=model.num_nodes).astype(np.float32)
+        self._node_constraint_count = wp.array(counts, dtype=float, device=model.device)
+
+    # ------------------------------------------------------------------ buffers
+    def scratch(self, num_worlds: int) -> _Scratch:
+        s = self._scratch.get(num_worlds)
+        if s is None:
+            m, d, W = self.model, self.model.device, num_worlds
+            s = _Scratch(
+                x_prev=wp.zeros((W, m.num_nodes), dtype=wp.vec3, device=d),
+                lambdas=wp.zeros((W, m.num_tets), dtype=wp.vec2, device=d),
+                delta=wp.zeros((W, m.num_nodes), dtype=wp.vec3, device=d),
+                gripper_start=wp.zeros((W, max(m.num_grippers, 1)), dtype=wp.vec3, device=d),
+                max_strain=wp.zeros((W, m.num_tets), dtype=float, device=d),
+                node_force=wp.zeros((W, m.num_nodes), dtype=wp.vec3, device=d),
+                gripper_force=wp.zeros((W, max(m.num_grippers, 1)), dtype=wp.vec3, device=d),
+            )
+            self._scratch[num_worlds] = s
+        return s
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, state_in: State, state_out: State, control: Control | None, dt: float) -> None:
+        """Advance every world by ``dt`` seconds; grippers move linearly to ``control.gripper_targets``.
+
+        ``state_out`` may be ``state_in`` (in-place). No host synchronisation: safe to capture in a
+        CUDA graph.
+        """
+        m = self.model
+        W = state_in.num_worlds
+        s = self.scratch(W)
+        if state_out is not state_in:
+            state_out.assign(state_in)
+        x, v = state_out.positions, state_out.velocities
+        grip_end = control.gripper_targets if control is not None else state_out.gripper_positions
+        if m.num_grippers:
+            wp.copy(s.gripper_start, state_out.gripper_positions)
+        h = dt / self.substeps
+        inv_h2 = 1.0 / (h * h)
+        dev = m.device
+        if self.schedule == "serial":
+            self._step_serial(W, h, s, grip_end, x, v)
+        else:
+            self._step_parallel(W, h, inv_h2, s, grip_end, x, v)
+        if m.num_grippers:
+            wp.copy(state_out.gripper_positions, grip_end)
+
+    def _step_serial(self, W, h, s, grip_end, x, v) -> None:
+        m = self.model
+        wp.launch(
+            kernels.step_worlds_serial, dim=W,
+            inputs=[m.node_inv_mass, m.damping, self._gravity, m.grasp_node, m.grasp_gripper, m.grasp_offset,
+                    m.tets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
+                    m.poisson_ratio, m.attach_nodes_a, m.attach_weights_a, m.attach_nodes_b,
+                    m.attach_weights_b, m.support_height if np.isfinite(m.support_height) else 0.0,
+                    m.support_friction, int(np.isfinite(m.support_height)), h, self.substeps,
+                    self.iterations, s.gripper_start, grip_end, x, v, s.x_prev, s.lambdas],
+            device=m.device,
+        )  # fmt: skip
+
+    def _step_parallel(self, W, h, inv_h2, s, grip_end, x, v) -> None:
+        m = self.model
+        dev = m.device
+        for sub in range(self.substeps):
+            wp.launch(
+                kernels.integrate_nodes, dim=(W, m.num_nodes),
+                inputs=[m.node_inv_mass, m.damping, self._gravity, h, x, v, s.x_prev], device=dev,
+            )  # fmt: skip
+            if m.grasp_node.shape[0]:
+                wp.launch(
+                    kernels.place_grasped_nodes, dim=(W, m.grasp_node.shape[0]),
+                    inputs=[m.grasp_node, m.grasp_gripper, m.grasp_offset, s.gripper_start, grip_end,
+                            (sub + 1) / self.substeps, x], device=dev,
+                )  # fmt: skip
+            s.lambdas.zero_()
+            for _ in range(self.iterations):
+                self._sweep_tets(W, x, s, inv_h2)
+                self._sweep_attachments(W, x)
+                if np.isfinite(m.support_height):
+                    wp.launch(
+                        kernels.support_contact, dim=(W, m.num_nodes),
+                        inputs=[m.node_inv_mass, m.support_height, m.support_friction, s.x_prev, x],
+                        device=dev,
+                    )  # fmt: skip
+            wp.launch(kernels.update_velocities, dim=(W, m.num_nodes), inputs=[1.0 / h, x, s.x_prev, v], device=dev)
+
+    def _sweep_tets(self, W: int, x: wp.array, s: _Scratch, inv_h2: float) -> None:
+        m = self.model
+        common = [m.tets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.node_inv_mass,
+                  m.youngs_modulus, m.poisson_ratio]  # fmt: skip
+        if self.method == "gauss_seidel":
+            offs = m.tet_colour_offsets
+            for c in range(len(offs) - 1):
+                n = int(offs[c + 1] - offs[c])
+                wp.launch(
+                    kernels.solve_tetrahedra_gauss_seidel, dim=(W, n),
+                    inputs=[*common, int(offs[c]), inv_h2, x, s.lambdas], device=m.device,
+                )  # fmt: skip
+        else:
+            wp.launch(
+                kernels.solve_tetrahedra_jacobi, dim=(W, m.num_tets),
+                inputs=[*common, inv_h2, x, s.lambdas, s.delta], device=m.device,
+            )  # fmt: skip
+            wp.launch(
+                kernels.apply_jacobi, dim=(W, m.num_nodes),
+                inputs=[self._node_constraint_count, self.relaxation, s.delta, x], device=m.device,
+            )  # fmt: skip
+
+    def _sweep_attachments(self, W: int, x: wp.array) -> None:
+        m = self.model
+        offs = m.attach_colour_offsets
+        for c in range(len(offs) - 1):
+            n = int(offs[c + 1] - offs[c])
+            wp.launch(
+                kernels.solve_attachments, dim=(W, n),
+                inputs=[m.attach_nodes_a, m.attach_weights_a, m.attach_nodes_b, m.attach_weights_b,
+                        m.node_inv_mass, int(offs[c]), x], device=m.device,
+            )  # fmt: skip
+
+    # ------------------------------------------------------------------ outputs
+    def compute_diagnostics(self, state: State) -> tuple[wp.array, wp.array]:
+        """Per-tet max principal true strain (W, T) and per-gripper tissue reaction force (W, G) vec3, N.
+
+        The arrays are the solver's own buffers, overwritten by the next call.
+        """
+        m = self.model
+        W = state.num_worlds
+        s = self.scratch(W)
+        s.node_force.zero_()
+        s.gripper_force.zero_()
+        wp.launch(
+            kernels.tet_strain_and_forces, dim=(W, m.num_tets),
+            inputs=[m.tets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
+                    m.poisson_ratio, state.positions, s.max_strain, s.node_force], device=m.device,
+        )  # fmt: skip
+        if m.grasp_node.shape[0]:
+            wp.launch(
+                kernels.gripper_reaction, dim=(W, m.grasp_node.shape[0]),
+                inputs=[m.grasp_node, m.grasp_gripper, m.node_mass, self._gravity, s.node_force,
+                        s.gripper_force], device=m.device,
+            )  # fmt: skip
+        return s.max_strain, s.gripper_force
+
+
+def reset_worlds(src: State, dst: State, src_world: int = 0) -> None:
+    """Copy world ``src_world`` of ``src`` into every world of ``dst``, on the device (the MPPI reset)."""
+    W = dst.num_worlds
+    dev = dst.positions.device
+    n = dst.positions.shape[1]
+    wp.launch(kernels.broadcast_world, dim=(W, n), inputs=[src.positions, src_world, dst.positions], device=dev)
+    wp.launch(kernels.broadcast_world, dim=(W, n), inputs=[src.velocities, src_world, dst.velocities], device=dev)
+    g = dst.gripper_positions.shape[1]
+    if g:
+        wp.launch(
+            kernels.broadcast_world, dim=(W, g),
+            inputs=[src.gripper_positions, src_world, dst.gripper_positions], device=dev,
+        )  # fmt: skip
