@@ -110,7 +110,6 @@ class XPBDSolver:
             wp.copy(s.gripper_start, state_out.gripper_positions)
         h = dt / self.substeps
         inv_h2 = 1.0 / (h * h)
-        dev = m.device
         if self.schedule == "serial":
             self._step_serial(W, h, s, grip_end, x, v)
         else:
