@@ -98,7 +98,7 @@ def orient_tets(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
 def boundary_faces(tets: np.ndarray) -> np.ndarray:
     """(F, 3) faces that belong to exactly one tet, wound outward (for positive tets)."""
     # faces opposite node 0..3, wound so the normal points away from the opposite node
-    local = np.array([[1, 3, 2], [0, 2, 3], [0, 3, 1], [0, 1, 2]])
+    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
     faces = tets[:, local].reshape(-1, 3)
     key = np.sort(faces, axis=1)
     _, idx, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
@@ -156,7 +156,14 @@ def barycentric(points: np.ndarray, nodes: np.ndarray, tets: np.ndarray) -> tupl
 
 
 def validate_tet_mesh(nodes: np.ndarray, tets: np.ndarray, *, max_extent_m: float = 2.0) -> None:
-    """Raise MeshError if the mesh is empty, has bad indices, degenerate/inverted tets or an implausible size."""
+    """Raise ``MeshError`` if the mesh cannot be simulated, saying why.
+
+    Checks, in order: shapes (nodes (N >= 4, 3), tets (T >= 1, 4)), finite coordinates, tet indices in
+    range, a plausible size (1 mm to ``max_extent_m`` across; a 250 m liver means millimetres were
+    read as metres), no tet using a node twice, no degenerate (near zero-volume) tets and no tets
+    inverted against the others. A mesh whose tets are *all* negatively oriented is accepted (the
+    caller may reorient it with ``orient_tets``).
+    """
     nodes = np.asarray(nodes)
     tets = np.asarray(tets)
     if nodes.ndim != 2 or nodes.shape[1] != 3 or len(nodes) < 4:
@@ -167,24 +174,116 @@ def validate_tet_mesh(nodes: np.ndarray, tets: np.ndarray, *, max_extent_m: floa
         raise MeshError("mesh has non-finite node coordinates (NaN or inf)")
     if tets.min() < 0 or tets.max() >= len(nodes):
         raise MeshError(f"tet indices run from {tets.min()} to {tets.max()} but there are {len(nodes)} nodes")
-    extent = float(np.ptp(nodes, axis=0).max())
+    extent = float(np.ptp(nodes[np.unique(tets)], axis=0).max())
     if extent > max_extent_m:
         raise MeshError(
             f"mesh is {extent:.3g} m across: implausible for tissue (limit {max_extent_m} m); "
-            "are the units millimetres? scale the mesh to metres"
+            f"if its units are millimetres it is {extent * 1e-3:.3g} m: scale the mesh by 0.001 to metres"
         )
     if extent < 1e-3:
-        raise MeshError(f"mesh is only {extent * 1e3:.3g} mm across: implausible for tissue; are the units wrong?")
+        raise MeshError(
+            f"mesh is only {extent * 1e3:.3g} mm across: implausible for tissue (at least 1 mm); are the units wrong?"
+        )
+    s = np.sort(tets, axis=1)
+    repeated = np.any(s[:, 1:] == s[:, :-1], axis=1)
+    if np.any(repeated):
+        i = int(np.argmax(repeated))
+        raise MeshError(
+            f"{int(repeated.sum())} degenerate tetrahedra use a node twice, e.g. tet {i}: {tets[i].tolist()}"
+        )
     vol = signed_volumes(nodes, tets)
-    scale = extent**3
-    bad = np.abs(vol) < 1e-12 * scale
+    typical = float(np.median(np.abs(vol)))
+    bad = np.abs(vol) <= max(1e-6 * typical, 1e-15 * extent**3)
     if np.any(bad):
-        raise MeshError(f"{int(bad.sum())} degenerate (zero-volume) tetrahedra, e.g. tet {int(np.argmax(bad))}")
+        raise MeshError(
+            f"{int(bad.sum())} degenerate (zero-volume) tetrahedra, e.g. tet {int(np.argmax(bad))} "
+            f"(volume {vol[np.argmax(bad)]:.3g} m^3, typical {typical:.3g} m^3)"
+        )
     neg = vol < 0
     if np.any(neg) and not np.all(neg):
+        minority = neg if neg.sum() <= len(tets) / 2 else ~neg
         raise MeshError(
-            f"{int(neg.sum())} of {len(tets)} tetrahedra are inverted (negative volume), e.g. tet {int(np.argmax(neg))}"
+            f"{int(minority.sum())} of {len(tets)} tetrahedra are inverted (opposite orientation to the rest), "
+            f"e.g. tet {int(np.argmax(minority))}"
         )
+
+
+def closest_points_on_triangles(points: np.ndarray, triangles: np.ndarray, chunk: int = 64) -> np.ndarray:
+    """(P, 3) closest point on a triangle soup ``triangles`` (F, 3, 3) to each of ``points`` (P, 3).
+
+    Brute force over all triangles (Ericson, Real-Time Collision Detection 5.1.5, vectorised), in
+    chunks of points; fine for the few thousand triangles of a display surface.
+    """
+    points = np.asarray(points, float)
+    a, b, c = (triangles[None, :, k] for k in range(3))
+    ab, ac = b - a, c - a
+    out = np.empty_like(points)
+    for lo in range(0, len(points), chunk):
+        p = points[lo : lo + chunk, None, :]
+        ap, bp, cp = p - a, p - b, p - c
+        d1, d2, d3, d4, d5, d6 = dot(ab, ap), dot(ac, ap), dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
+        va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            denom = 1.0 / (va + vb + vc)
+            v, w = vb * denom, vc * denom  # interior
+            # edge regions and vertex regions overwrite the interior solution where they apply
+            t_ab = d1 / (d1 - d3)
+            t_ac = d2 / (d2 - d6)
+            t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        v = np.where((vc <= 0) & (d1 >= 0) & (d3 <= 0), t_ab, v)
+        w = np.where((vc <= 0) & (d1 >= 0) & (d3 <= 0), 0.0, w)
+        v = np.where((vb <= 0) & (d2 >= 0) & (d6 <= 0), 0.0, v)
+        w = np.where((vb <= 0) & (d2 >= 0) & (d6 <= 0), t_ac, w)
+        on_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        v = np.where(on_bc, 1.0 - t_bc, v)
+        w = np.where(on_bc, t_bc, w)
+        at_a, at_b, at_c = (d1 <= 0) & (d2 <= 0), (d3 >= 0) & (d4 <= d3), (d6 >= 0) & (d5 <= d6)
+        v = np.where(at_a, 0.0, np.where(at_b, 1.0, np.where(at_c, 0.0, v)))
+        w = np.where(at_a, 0.0, np.where(at_b, 0.0, np.where(at_c, 1.0, w)))
+        q = a + v[..., None] * ab + w[..., None] * ac  # (p, F, 3)
+        best = np.argmin(((q - p) ** 2).sum(-1), axis=1)
+        out[lo : lo + chunk] = q[np.arange(len(best)), best]
+    return out
+
+
+def dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Dot product over the last axis, broadcasting the others."""
+    return (u * v).sum(-1)
+
+
+def snap_boundary(
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    target,
+    *,
+    min_volume_ratio: float = 0.1,
+    rounds: int = 40,
+) -> np.ndarray:
+    """Move the boundary nodes of a (voxel-like) tet mesh onto a surface without inverting any tet.
+
+    ``target(points (B, 3)) -> (B, 3)`` gives where each boundary node should go (e.g. the closest
+    point of the surface). Each node moves the fraction ``alpha`` of the way, starting at 1; nodes of
+    tets whose volume would fall below ``min_volume_ratio`` of their grid volume, the one that moved
+    farthest gets alpha halved, for
+    ``rounds`` rounds, then they stay where they are. Returns the new nodes (N, 3).
+    """
+    b = surface_nodes(tets)
+    goal = np.asarray(target(nodes[b]), float)
+    rest_vol = signed_volumes(nodes, tets)
+    alpha = np.ones(len(b))
+    for r in itertools.count():  # ends: once every culprit's alpha is 0 the mesh is the grid again
+        out = nodes.copy()
+        out[b] += alpha[:, None] * (goal - nodes[b])
+        bad_tets = signed_volumes(out, tets) < min_volume_ratio * rest_vol
+        if not np.any(bad_tets):
+            return out
+        # in each bad tet, the boundary node that moved farthest gives way (halved, at last stays put)
+        moved = np.zeros(len(nodes))
+        moved[b] = alpha * np.linalg.norm(goal - nodes[b], axis=1)
+        culprit_nodes = np.unique(tets[bad_tets][np.arange(bad_tets.sum()), np.argmax(moved[tets[bad_tets]], axis=1)])
+        culprits = np.isin(b, culprit_nodes)
+        alpha[culprits] = 0.5 * alpha[culprits] if r < rounds else 0.0
+    raise AssertionError("unreachable")
 
 
 def surface_nodes(tets: np.ndarray) -> np.ndarray:
