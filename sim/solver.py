@@ -43,7 +43,9 @@ class XPBDSolver:
         relaxation: Jacobi over-relaxation factor omega (ignored by Gauss-Seidel).
         schedule: ``"serial"`` (one thread per world runs the whole step: no launch overhead, the
             default on CPU) or ``"parallel"`` (one thread per element and colour, the default on
-            CUDA). Both give the same Gauss-Seidel order; Jacobi is always parallel.
+            CUDA). Both give the same Gauss-Seidel order; Jacobi is always parallel. ``"fused"``
+            (Gauss-Seidel): one launch per control step, one thread block per world, barriers between
+            colours (``sim/solver_gpu.py``); same order again.
     """
 
     def __init__(
@@ -67,7 +69,7 @@ class XPBDSolver:
         self.relaxation = float(relaxation)
         if schedule is None:
             schedule = "serial" if wp.get_device(model.device).is_cpu and method == "gauss_seidel" else "parallel"
-        if schedule not in ("serial", "parallel") or (schedule == "serial" and method != "gauss_seidel"):
+        if schedule not in ("serial", "parallel", "fused") or (schedule != "parallel" and method != "gauss_seidel"):
             raise ValueError(f"schedule {schedule!r} not available with method {method!r}")
         self.schedule = schedule
         self._scratch: dict[int, _Scratch] = {}
@@ -112,6 +114,10 @@ class XPBDSolver:
         inv_h2 = 1.0 / (h * h)
         if self.schedule == "serial":
             self._step_serial(W, h, s, grip_end, x, v)
+        elif self.schedule == "fused":
+            from sim.solver_gpu import step_fused
+
+            step_fused(self, W, h, s, grip_end, x, v)
         else:
             self._step_parallel(W, h, inv_h2, s, grip_end, x, v)
         if m.num_grippers:

@@ -1,0 +1,158 @@
+"""Fused XPBD control step: one launch per control step, one thread block per world.
+
+The ``"parallel"`` schedule of :class:`sim.solver.XPBDSolver` launches one kernel per colour, per
+sweep, per substep: for the liver (30 tet colours, 9 attachment colours) with 10 substeps and 2
+iterations that is about 830 launches per control step, and at a few hundred worlds the GPU spends
+its time on launch gaps. ``"fused"`` runs the whole control step in ONE launch: block ``w`` owns
+world ``w``; its threads split each colour's elements between them (a colour's elements share no
+node, so they do not race), and a block-wide barrier separates colours. The element operations are
+the very ``@wp.func`` functions of ``sim/kernels.py``, in the same colour order, so the result is
+the serial / parallel Gauss-Seidel result to rounding (bit-identical on CPU).
+
+State stays in global memory (a world is a few kB and stays in L1/L2). The barrier is
+``__syncthreads()`` on CUDA; on CPU it is Warp's cooperative-fiber barrier when
+``wp.config.enable_cpu_blocks`` is True (that is how the tests check the barriers), otherwise the
+CPU block has one lane and the kernel is the serial kernel.
+
+Launch: ``wp.launch_tiled(step_worlds_fused, dim=[W], block_dim=B)``; ``w, lane = wp.tid()``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from sim.kernels import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func_native("WP_TILE_SYNC();")
+def block_sync():
+    """Barrier over the threads of one block (``__syncthreads()`` on CUDA, fiber barrier on CPU)."""
+    ...
+
+
+@wp.kernel
+def step_worlds_fused(
+    # Model:
+    inv_mass: wp.array(dtype=float),
+    damping: wp.array(dtype=float),
+    gravity: wp.vec3,
+    grasp_node: wp.array(dtype=int),
+    grasp_gripper: wp.array(dtype=int),
+    grasp_offset: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=int),
+    tet_colour_offsets: wp.array(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    nodes_a: wp.array2d(dtype=int),
+    weights_a: wp.array(dtype=wp.vec4),
+    nodes_b: wp.array2d(dtype=int),
+    weights_b: wp.array(dtype=wp.vec4),
+    attach_colour_offsets: wp.array(dtype=int),
+    support_height: float,
+    support_friction: float,
+    use_support: int,
+    # Params:
+    h: float,
+    substeps: int,
+    iterations: int,
+    # Data in:
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    gripper_end: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    v: wp.array2d(dtype=wp.vec3),
+    x_prev: wp.array2d(dtype=wp.vec3),
+    lambdas: wp.array2d(dtype=wp.vec2),
+):
+    """One control step of world ``w`` by the threads of block ``w`` (same operation order as
+    ``step_worlds_serial``). Per-node phases (predict, contact, velocity) map node i to lane
+    i % B in all of them, so they need no barrier among themselves; every phase that reads what
+    another lane wrote is preceded by ``block_sync()``. All threads reach every barrier (the loop
+    bounds of the barrier loops are uniform over the block)."""
+    w, lane = wp.tid()
+    nb = wp.block_dim()
+    num_nodes = x.shape[1]
+    num_tets = tets.shape[0]
+    num_grasp = grasp_node.shape[0]
+    num_tet_colours = tet_colour_offsets.shape[0] - 1
+    num_attach_colours = attach_colour_offsets.shape[0] - 1
+    inv_h2 = 1.0 / (h * h)
+    for sub in range(substeps):
+        for i in range(lane, num_nodes, nb):
+            predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
+        block_sync()  # place_grasped_node overwrites x of nodes another lane just predicted
+        blend = float(sub + 1) / float(substeps)
+        for k in range(lane, num_grasp, nb):
+            place_grasped_node(w, k, grasp_node, grasp_gripper, grasp_offset, gripper_start, gripper_end, blend, x)
+        for t in range(lane, num_tets, nb):
+            lambdas[w, t] = wp.vec2()
+        block_sync()
+        for _it in range(iterations):
+            for c in range(num_tet_colours):
+                for t in range(tet_colour_offsets[c] + lane, tet_colour_offsets[c + 1], nb):
+                    solve_tet(
+                        w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
+                    )
+                block_sync()
+            for c in range(num_attach_colours):
+                for a in range(attach_colour_offsets[c] + lane, attach_colour_offsets[c + 1], nb):
+                    solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
+                block_sync()
+            if use_support != 0:
+                for i in range(lane, num_nodes, nb):
+                    contact_node(w, i, inv_mass, support_height, support_friction, x_prev, x)
+                block_sync()
+        for i in range(lane, num_nodes, nb):
+            v[w, i] = (x[w, i] - x_prev[w, i]) / h
+        block_sync()
+
+
+def default_block_dim(model, device: str) -> int:
+    """Threads per world: the largest colour rounded up to a warp (32), at most 256; 1 on CPU unless
+    ``wp.config.enable_cpu_blocks`` (then 8, enough to exercise the barriers)."""
+    if wp.get_device(device).is_cpu:
+        return 8 if wp.config.enable_cpu_blocks else 1
+    largest = max(int(np.diff(model.tet_colour_offsets).max(initial=1)),
+                  int(np.diff(model.attach_colour_offsets).max(initial=1)))  # fmt: skip
+    return int(min(256, max(32, -(-largest // 32) * 32)))
+
+
+class FusedStepper:
+    """Device-side colour offsets and launch settings for one model (built once per solver)."""
+
+    def __init__(self, model, block_dim: int | None = None) -> None:
+        self.model = model
+        self.block_dim = int(block_dim) if block_dim else default_block_dim(model, model.device)
+        self.tet_offsets = wp.array(np.asarray(model.tet_colour_offsets, np.int32), dtype=int, device=model.device)
+        self.attach_offsets = wp.array(
+            np.asarray(model.attach_colour_offsets, np.int32), dtype=int, device=model.device
+        )
+
+    def launch(self, solver, num_worlds: int, h: float, s, grip_end, x, v) -> None:
+        """Advance all worlds by ``solver.substeps`` substeps of length ``h`` (s); one launch."""
+        m = self.model
+        use_support = int(np.isfinite(m.support_height))
+        wp.launch_tiled(
+            step_worlds_fused, dim=[num_worlds], block_dim=self.block_dim,
+            inputs=[m.node_inv_mass, m.damping, solver._gravity, m.grasp_node, m.grasp_gripper, m.grasp_offset,
+                    m.tets, self.tet_offsets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
+                    m.poisson_ratio, m.attach_nodes_a, m.attach_weights_a, m.attach_nodes_b, m.attach_weights_b,
+                    self.attach_offsets, m.support_height if use_support else 0.0, m.support_friction, use_support,
+                    h, solver.substeps, solver.iterations, s.gripper_start, grip_end, x, v, s.x_prev, s.lambdas],
+            device=m.device,
+        )  # fmt: skip
+
+
+def step_fused(solver, num_worlds: int, h: float, s, grip_end, x, v) -> None:
+    """The ``schedule="fused"`` body of ``XPBDSolver.step`` (called from sim/solver.py)."""
+    stepper = getattr(solver, "_fused", None)
+    if stepper is None or stepper.model is not solver.model:
+        stepper = FusedStepper(solver.model, getattr(solver, "fused_block_dim", None))
+        solver._fused = stepper
+    stepper.launch(solver, num_worlds, h, s, grip_end, x, v)
