@@ -27,7 +27,7 @@ from sim.mesh import (
 TET_SUFFIXES = (".msh", ".vtk", ".vtu")
 SURFACE_SUFFIXES = (".obj", ".stl", ".ply")
 MESH_SUFFIXES = TET_SUFFIXES + SURFACE_SUFFIXES
-_MESHIO_FORMATS = {".msh": "gmsh", ".vtk": "vtk", ".vtu": "vtu"}
+_MESHIO_FORMATS = {".msh": ("gmsh", "ansys"), ".vtk": ("vtk",), ".vtu": ("vtu",)}  # tried in order
 MAX_EXTENT_M = 2.0  # m: larger is not tissue (units probably mm)
 MIN_EXTENT_M = 1e-3  # m
 DEFAULT_TARGET_TETS = 1500  # tets of a tetrahedralised surface when no cell size is given (drives CPU cost)
@@ -62,11 +62,17 @@ def load_tet_mesh(path: str | Path) -> TetMesh:
     import meshio
 
     path = Path(path)
-    try:
-        m = meshio.read(path, file_format=_MESHIO_FORMATS.get(path.suffix.lower()))
-    except (Exception, SystemExit) as e:  # meshio raises many types, and sys.exit()s on some bad files
-        detail = str(e) if not isinstance(e, SystemExit) else "not a valid file of this format"
-        raise MeshError(f"could not read {path.name} as a {path.suffix} tet mesh: {detail}") from None
+    formats = _MESHIO_FORMATS.get(path.suffix.lower(), (None,))
+    m, errors = None, []
+    for fmt in formats:
+        try:
+            m = meshio.read(path, file_format=fmt)
+            break
+        except (Exception, SystemExit) as e:  # meshio raises many types, and sys.exit()s without a format
+            bare = isinstance(e, SystemExit) or not str(e)
+            errors.append(f"not a valid {fmt} file" if bare else f"{fmt}: {e}")
+    if m is None:
+        raise MeshError(f"could not read {path.name} as a tet mesh ({'; '.join(errors)})")
     if len(m.points) == 0:
         raise MeshError(f"{path.name} is empty (no points)")
     tets = [np.asarray(c.data) for c in m.cells if c.type == "tetra"]
