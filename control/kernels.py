@@ -1,0 +1,307 @@
+"""Warp kernels of the MPPI iteration: sampling, costs, weights, update and shift, all on the device.
+
+Shapes: ``M`` rollouts (predictor worlds), ``H`` horizon steps, ``G`` grippers, ``P`` target points,
+``T`` tets. Controls are gripper displacements per control step (m); positions are in m. Every kernel
+reads and writes preallocated buffers only and takes no host decision, so one MPPI iteration can be
+captured once as a CUDA graph and replayed.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+@wp.func
+def clamp_norm(v: wp.vec3, limit: float) -> wp.vec3:
+    """v scaled down to length ``limit`` if longer (the rate limit, m per control step)."""
+    n = wp.length(v)
+    if n > limit:
+        return v * (limit / n)
+    return v
+
+
+@wp.func
+def clamp_box(p: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> wp.vec3:
+    return wp.vec3(wp.clamp(p[0], lo[0], hi[0]), wp.clamp(p[1], lo[1], hi[1]), wp.clamp(p[2], lo[2], hi[2]))
+
+
+@wp.kernel
+def sample_controls(
+    # Model:
+    workspace_lo: wp.vec3,
+    workspace_hi: wp.vec3,
+    axis_mask: wp.vec3,
+    # Params:
+    seed: int,
+    noise_std: float,
+    noise_beta: float,
+    rate_limit: float,
+    zero_sample: int,
+    rate_weight: float,
+    smooth_weight: float,
+    # Data in:
+    counter: wp.array(dtype=int),
+    nominal: wp.array2d(dtype=wp.vec3),
+    last_control: wp.array(dtype=wp.vec3),
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    eps: wp.array3d(dtype=wp.vec3),
+    targets: wp.array3d(dtype=wp.vec3),
+    cost: wp.array(dtype=float),
+):
+    """Sample one perturbed control sequence per (rollout m, gripper g) and clamp it to the bounds.
+
+    Noise (eq. 11): n_t ~ N(0, sigma^2 I) per axis, time-correlated as an AR(1) process
+    e_t = beta e_{t-1} + sqrt(1 - beta^2) n_t (beta = 0: i.i.d., the plain algorithm); rollout 0 has
+    e = 0 when ``zero_sample`` (the nominal sequence itself is in the batch).
+    Control v_t = u_t + e_t, masked to the allowed axes, clamped to |v_t| <= rate_limit, and the
+    gripper path p_t = p_{t-1} + v_t clamped to the workspace box. The perturbation actually applied,
+    eps_t = v_t - u_t, is stored for the update (eq. 14); the gripper targets p_t for the rollout.
+    Control-rate cost: rate_weight |v_t|^2 + smooth_weight |v_t - v_{t-1}|^2 (v_{-1} the last applied).
+    """
+    m, g = wp.tid()
+    horizon = nominal.shape[0]
+    rng = wp.rand_init(seed, (counter[0] * eps.shape[0] + m) * eps.shape[2] + g)
+    p = gripper_start[0, g]
+    e = wp.vec3()
+    v_prev = last_control[g]
+    c = wp.float32(0.0)
+    innov = wp.sqrt(wp.max(1.0 - noise_beta * noise_beta, 0.0))
+    for t in range(horizon):
+        n = wp.vec3(wp.randn(rng), wp.randn(rng), wp.randn(rng)) * noise_std
+        if t == 0:
+            e = n
+        else:
+            e = e * noise_beta + n * innov
+        if zero_sample != 0 and m == 0:
+            e = wp.vec3()
+        u = nominal[t, g]
+        v = wp.cw_mul(u + e, axis_mask)
+        v = clamp_norm(v, rate_limit)
+        p_next = clamp_box(p + v, workspace_lo, workspace_hi)
+        v = p_next - p
+        eps[m, t, g] = v - u
+        targets[t, m, g] = p_next
+        dv = v - v_prev
+        c += rate_weight * wp.dot(v, v) + smooth_weight * wp.dot(dv, dv)
+        v_prev = v
+        p = p_next
+    wp.atomic_add(cost, m, c)
+
+
+@wp.kernel
+def tracking_cost(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    point_tet: wp.array(dtype=int),
+    point_weights: wp.array(dtype=wp.vec4),
+    # Params:
+    weight: float,
+    # Data in:
+    goals: wp.array(dtype=wp.vec3),
+    x: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    cost: wp.array(dtype=float),
+):
+    """J[m] += weight * |y_p - y*_p|^2 with y_p = sum_k beta_k x[tet_k] the embedded target point (eq. 1a)."""
+    m, p = wp.tid()
+    t = point_tet[p]
+    b = point_weights[p]
+    y = x[m, tets[t, 0]] * b[0] + x[m, tets[t, 1]] * b[1] + x[m, tets[t, 2]] * b[2] + x[m, tets[t, 3]] * b[3]
+    d = y - goals[p]
+    wp.atomic_add(cost, m, weight * wp.dot(d, d))
+
+
+@wp.kernel
+def safety_cost(
+    # Params:
+    strain_soft: float,
+    strain_limit: float,
+    strain_weight: float,
+    force_soft: float,
+    force_limit: float,
+    force_weight: float,
+    hard_penalty: float,
+    # Data in:
+    strain_now: wp.array2d(dtype=float),
+    force_now: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    peak_strain: wp.array(dtype=float),
+    peak_force: wp.array(dtype=float),
+    cost: wp.array(dtype=float),
+):
+    """Safety g(x) <= 0 (eq. 1f) as penalties on this step's worst tet strain and gripper force.
+
+    J[m] += w_s (max(0, s - s_soft) / s_lim)^2 + w_f (max(0, f - f_soft) / f_lim)^2, plus ``hard_penalty``
+    (and the same quadratic growth) when s > s_lim or f > f_lim. ``peak_*`` track the horizon maxima.
+    """
+    m = wp.tid()
+    s = wp.float32(-1.0e30)
+    for t in range(strain_now.shape[1]):
+        s = wp.max(s, strain_now[m, t])
+    f = wp.float32(0.0)
+    for g in range(force_now.shape[1]):
+        f = wp.max(f, wp.length(force_now[m, g]))
+    peak_strain[m] = wp.max(peak_strain[m], s)
+    peak_force[m] = wp.max(peak_force[m], f)
+    c = wp.float32(0.0)
+    if s > strain_soft:
+        r = (s - strain_soft) / strain_limit
+        c += strain_weight * r * r
+    if s > strain_limit:
+        c += hard_penalty * (1.0 + (s - strain_limit) / strain_limit)
+    if force_weight > 0.0:
+        if f > force_soft:
+            r = (f - force_soft) / force_limit
+            c += force_weight * r * r
+        if f > force_limit:
+            c += hard_penalty * (1.0 + (f - force_limit) / force_limit)
+    cost[m] = cost[m] + c
+
+
+@wp.kernel
+def importance_weights(
+    # Params:
+    temperature: float,
+    ess_target: float,
+    adaptive: int,
+    # Data in:
+    cost: wp.array(dtype=float),
+    # Data out:
+    weights: wp.array(dtype=float),
+    stats: wp.array(dtype=float),
+):
+    """w_m = exp(-(J_m - J_min)/lambda) / sum_j exp(-(J_j - J_min)/lambda) (eq. 13), one thread.
+
+    Non-finite costs (a rollout that blew up) get weight 0. The weights are finite and sum to 1 for
+    any finite costs, however large or equal, because the best sample has exp(0) = 1. With
+    ``adaptive``, lambda is found by bisection (in log space) so that the effective sample size
+    (sum w)^2 / sum w^2 equals ``ess_target`` (clamped to [1, M]): a temperature normalised by the cost
+    spread. If no cost is finite, every weight is 0 (the update leaves the nominal sequence).
+    stats: [J_min, J_mean (finite), lambda, ESS, number of non-finite costs, J_0].
+    """
+    num = cost.shape[0]
+    jmin = wp.float32(3.0e38)
+    jmax = wp.float32(-3.0e38)
+    jsum = wp.float32(0.0)
+    valid = wp.int32(0)
+    for m in range(num):
+        j = cost[m]
+        if wp.isfinite(j) and j < 3.0e38:
+            valid += 1
+            jsum += j
+            jmin = wp.min(jmin, j)
+            jmax = wp.max(jmax, j)
+    lam = temperature
+    if valid > 0 and adaptive != 0:
+        spread = wp.max(jmax - jmin, 1.0e-30)
+        lo = wp.log(spread) - 30.0
+        hi = wp.log(spread) + 10.0
+        target = wp.clamp(ess_target, 1.0, float(valid))
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            lt = wp.exp(mid)
+            s1 = wp.float32(0.0)
+            s2 = wp.float32(0.0)
+            for m in range(num):
+                j = cost[m]
+                if wp.isfinite(j) and j < 3.0e38:
+                    q = wp.exp(-(j - jmin) / lt)
+                    s1 += q
+                    s2 += q * q
+            if s1 * s1 / s2 < target:
+                lo = mid
+            else:
+                hi = mid
+        lam = wp.exp(hi)
+    total = wp.float32(0.0)
+    total2 = wp.float32(0.0)
+    for m in range(num):
+        j = cost[m]
+        q = wp.float32(0.0)
+        if valid > 0 and wp.isfinite(j) and j < 3.0e38:
+            q = wp.exp(-(j - jmin) / lam)
+        weights[m] = q
+        total += q
+        total2 += q * q
+    if total > 0.0:
+        for m in range(num):
+            weights[m] = weights[m] / total
+    stats[0] = jmin
+    stats[1] = jsum / wp.max(float(valid), 1.0)
+    stats[2] = lam
+    stats[3] = 0.0
+    if total2 > 0.0:
+        stats[3] = total * total / total2
+    stats[4] = float(num - valid)
+    stats[5] = cost[0]
+
+
+@wp.kernel
+def update_nominal(
+    # Params:
+    rate_limit: float,
+    # Data in:
+    weights: wp.array(dtype=float),
+    eps: wp.array3d(dtype=wp.vec3),
+    # Data in/out:
+    nominal: wp.array2d(dtype=wp.vec3),
+):
+    """u_t <- u_t + sum_m w_m eps_t^(m) (eq. 14), clamped to the rate limit; one thread per (t, g)."""
+    t, g = wp.tid()
+    du = wp.vec3()
+    for m in range(weights.shape[0]):
+        du += eps[m, t, g] * weights[m]
+    nominal[t, g] = clamp_norm(nominal[t, g] + du, rate_limit)
+
+
+@wp.kernel
+def command_and_shift(
+    # Model:
+    workspace_lo: wp.vec3,
+    workspace_hi: wp.vec3,
+    # Params:
+    fill_last: int,
+    # Data in:
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    nominal: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    command: wp.array(dtype=wp.vec3),
+    last_control: wp.array(dtype=wp.vec3),
+    counter: wp.array(dtype=int),
+):
+    """Apply u_0 (Nc = 1): command = clamp(p + u_0) to the workspace; shift u_t <- u_{t+1} (warm start),
+    the last entry kept (``fill_last``) or zeroed. Gripper 0's thread advances the sampling counter."""
+    g = wp.tid()
+    p = gripper_start[0, g]
+    target = clamp_box(p + nominal[0, g], workspace_lo, workspace_hi)
+    command[g] = target
+    last_control[g] = target - p
+    horizon = nominal.shape[0]
+    for t in range(horizon - 1):
+        nominal[t, g] = nominal[t + 1, g]
+    if fill_last == 0:
+        nominal[horizon - 1, g] = wp.vec3()
+    if g == 0:
+        counter[0] = counter[0] + 1
+
+
+@wp.kernel
+def embedded_errors(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    point_tet: wp.array(dtype=int),
+    point_weights: wp.array(dtype=wp.vec4),
+    # Data in:
+    goals: wp.array(dtype=wp.vec3),
+    x: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    err: wp.array(dtype=float),
+):
+    """|y_p - y*_p| (m) in world 0 (used for the predicted error of the nominal rollout)."""
+    p = wp.tid()
+    t = point_tet[p]
+    b = point_weights[p]
+    y = x[0, tets[t, 0]] * b[0] + x[0, tets[t, 1]] * b[1] + x[0, tets[t, 2]] * b[2] + x[0, tets[t, 3]] * b[3]
+    err[p] = wp.length(y - goals[p])

@@ -1,0 +1,267 @@
+"""MPPI (eqs. 11-14) with the tissue simulator as its predictive model, every step on the device.
+
+One iteration (``MPPI.command``): reset the M predictor worlds to the plant state, sample M perturbed
+control sequences over the horizon H, roll them out through the batched XPBD solver while
+accumulating each world's cost (tracking, control rate, terminal, strain and force penalties),
+compute the importance weights, update the nominal sequence, emit its first control and shift it.
+Only the command (G, 3) and a few scalars come back to the host. On CUDA the iteration is captured
+once as a CUDA graph and replayed.
+
+Controls are gripper displacements per control step (m). Branches (plain vs improved) are settled in
+``__init__``; ``MPPIConfig.plain()`` is eqs. (11)-(14) exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from control import kernels as K
+from control.task import Task
+from sim.scenes import Scene
+from sim.solver import XPBDSolver, reset_worlds
+from sim.types import Control, State, make_state
+
+SHIFT_FILLS = ("last", "zero")
+
+
+@dataclass
+class MPPIConfig:
+    """MPPI settings. Lengths in m, times in s.
+
+    CPU defaults (this class's defaults) are chosen for a responsive interactive run on a 2-core CPU;
+    ``MPPIConfig.gpu()`` gives the paper's M = 300, H = 10.
+
+    rollouts: M sampled sequences per iteration. horizon: H = Np control steps (Nc = 1).
+    dt: control step, s (the plant must use the same). temperature: lambda of eq. (13) when
+    ``adaptive_temperature`` is off, in cost units. adaptive_temperature: choose lambda each iteration
+    so that the effective sample size is ``ess_fraction`` x M (normalised by the cost spread).
+    noise_std: sigma of the perturbation per axis and step, m. noise_beta: AR(1) time correlation of
+    the noise (0: i.i.d. as in the paper). zero_sample: rollout 0 is the nominal sequence itself.
+    shift_fill: after the shift, the last control is repeated ("last") or zeroed ("zero").
+    rate_limit: max gripper displacement per control step, m. substeps / iterations: predictor solver.
+    stiffness_scale: predictor E = scale x plant E (model-plant mismatch). safety: evaluate strain and
+    force penalties in the rollouts. use_cuda_graph: capture the iteration (default: on CUDA).
+    """
+
+    rollouts: int = 32
+    horizon: int = 6
+    dt: float = 0.1
+    temperature: float = 10.0
+    adaptive_temperature: bool = True
+    ess_fraction: float = 0.15
+    noise_std: float = 0.0012
+    noise_beta: float = 0.7
+    zero_sample: bool = True
+    shift_fill: str = "last"
+    rate_limit: float = 0.0025
+    substeps: int = 2
+    iterations: int = 2
+    stiffness_scale: float = 0.7
+    seed: int = 0
+    safety: bool = True
+    use_cuda_graph: bool | None = None
+
+    def __post_init__(self) -> None:
+        checks = {
+            "rollouts": self.rollouts >= 2, "horizon": self.horizon >= 1, "dt": self.dt > 0,
+            "temperature": self.temperature > 0, "ess_fraction": 0 < self.ess_fraction <= 1,
+            "noise_std": self.noise_std >= 0, "noise_beta": 0 <= self.noise_beta < 1,
+            "rate_limit": self.rate_limit > 0, "substeps": self.substeps >= 1, "iterations": self.iterations >= 1,
+            "stiffness_scale": self.stiffness_scale > 0, "shift_fill": self.shift_fill in SHIFT_FILLS,
+        }  # fmt: skip
+        allowed = {
+            "rollouts": ">= 2", "horizon": ">= 1", "dt": "> 0 s", "temperature": "> 0", "ess_fraction": "in (0, 1]",
+            "noise_std": ">= 0 m", "noise_beta": "in [0, 1)", "rate_limit": "> 0 m", "substeps": ">= 1",
+            "iterations": ">= 1", "stiffness_scale": "> 0", "shift_fill": f"one of {SHIFT_FILLS}",
+        }  # fmt: skip
+        for key, ok in checks.items():
+            if not ok:
+                raise ValueError(f"MPPIConfig.{key} = {getattr(self, key)!r} is not allowed: must be {allowed[key]}")
+
+    @classmethod
+    def gpu(cls, **kw) -> MPPIConfig:
+        """The paper's budget (M = 300, Np = 10) for a GPU."""
+        return cls(**{"rollouts": 300, "horizon": 10, **kw})
+
+    @classmethod
+    def for_device(cls, device: str, **kw) -> MPPIConfig:
+        return cls.gpu(**kw) if wp.get_device(device).is_cuda else cls(**kw)
+
+    def plain(self) -> MPPIConfig:
+        """The same budget with eqs. (11)-(14) exactly: i.i.d. noise, fixed lambda, no nominal sample,
+        zero-filled shift."""
+        return dataclasses.replace(
+            self, adaptive_temperature=False, noise_beta=0.0, zero_sample=False, shift_fill="zero"
+        )
+
+
+class MPPI:
+    """Sampling MPC whose predictor is the batched tissue simulator (M worlds) with its own material.
+
+    Args:
+        scene: the scene of the plant (same mesh, grasps and gravity); the predictor's Young's modulus
+            is ``config.stiffness_scale x scene.material.youngs_modulus``.
+        task: targets, goals, limits and weights.
+        config: settings. device: Warp device (the plant state passed to ``command`` must live there).
+    """
+
+    def __init__(self, scene: Scene, task: Task, config: MPPIConfig | None = None, *, device: str = "cpu") -> None:
+        self.config = cfg = config or MPPIConfig.for_device(device)
+        self.scene = scene
+        self.task = task
+        self.device = device
+        base = scene.build(device=device)
+        self.model = base.with_material(youngs_modulus=cfg.stiffness_scale * scene.material.youngs_modulus)
+        self.solver = XPBDSolver(self.model, substeps=cfg.substeps, iterations=cfg.iterations)
+        M, H, G = cfg.rollouts, cfg.horizon, self.model.num_grippers
+        if G == 0:
+            raise ValueError("the scene has no gripper to control")
+        self.num_grippers = G
+        lo, hi = (np.asarray(b, float) for b in scene.workspace)
+        self._lo, self._hi = wp.vec3(*lo), wp.vec3(*hi)
+        self._axis_mask = wp.vec3(1.0, 1.0, 0.0) if scene.planar else wp.vec3(1.0, 1.0, 1.0)
+        dev = device
+        self.state: State = make_state(self.model, M)
+        self._nominal = wp.zeros((H, G), dtype=wp.vec3, device=dev)
+        self._eps = wp.zeros((M, H, G), dtype=wp.vec3, device=dev)
+        self._targets = wp.zeros((H, M, G), dtype=wp.vec3, device=dev)
+        self._controls = [Control(self._targets[t]) for t in range(H)]
+        self._cost = wp.zeros(M, dtype=float, device=dev)
+        self._weights = wp.zeros(M, dtype=float, device=dev)
+        self._stats = wp.zeros(8, dtype=float, device=dev)
+        self._peak_strain = wp.zeros(M, dtype=float, device=dev)
+        self._peak_force = wp.zeros(M, dtype=float, device=dev)
+        self._command = wp.zeros(G, dtype=wp.vec3, device=dev)
+        self._last_control = wp.zeros(G, dtype=wp.vec3, device=dev)
+        self._counter = wp.zeros(1, dtype=int, device=dev)
+        self._point_tet = wp.array(task.point_tet.astype(np.int32), dtype=int, device=dev)
+        self._point_weights = wp.array(task.point_weights.astype(np.float32), dtype=wp.vec4, device=dev)
+        self._goals = wp.array(task.goals.astype(np.float32), dtype=wp.vec3, device=dev)
+        # branches settled here
+        self._adaptive = int(cfg.adaptive_temperature)
+        self._zero_sample = int(cfg.zero_sample)
+        self._fill_last = int(cfg.shift_fill == "last")
+        self._ess_target = float(cfg.ess_fraction * M)
+        w = task.weights
+        self._strain_soft = float(task.strain_margin * task.strain_limit)
+        finite_force = np.isfinite(task.force_limit)
+        self._force_limit = float(task.force_limit) if finite_force else 1.0
+        self._force_soft = float(task.strain_margin * task.force_limit) if finite_force else 1.0
+        self._force_weight = float(w.force) if finite_force else 0.0
+        self._use_graph = wp.get_device(dev).is_cuda if cfg.use_cuda_graph is None else bool(cfg.use_cuda_graph)
+        if self._use_graph and not wp.get_device(dev).is_cuda:
+            raise ValueError("use_cuda_graph needs a CUDA device")
+        self._graph = None
+        self._graph_key = None
+        self.iteration = 0
+        self.last_iteration_s = float("nan")
+        self.last_stats: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ public
+    def set_goals(self, goals: np.ndarray) -> None:
+        """New goals (P, 3) m for the task's target points (takes effect at the next iteration)."""
+        goals = np.asarray(goals, float).reshape(self.task.num_points, 3)
+        for k, g in enumerate(goals):
+            self.task.set_goal(k, g)
+        self._goals.assign(self.task.goals.astype(np.float32))
+
+    def reset(self) -> None:
+        """Forget the nominal sequence (zero controls) and restart the noise stream."""
+        self._nominal.zero_()
+        self._last_control.zero_()
+        self._counter.zero_()
+        self.iteration = 0
+
+    def nominal(self) -> np.ndarray:
+        """(H, G, 3) m: the current nominal displacement sequence (after the last shift)."""
+        return self._nominal.numpy().astype(np.float64)
+
+    def weights(self) -> np.ndarray:
+        """(M,) importance weights of the last iteration."""
+        return self._weights.numpy().astype(np.float64)
+
+    def costs(self) -> np.ndarray:
+        """(M,) accumulated rollout costs of the last iteration."""
+        return self._cost.numpy().astype(np.float64)
+
+    def command(self, plant_state: State) -> np.ndarray:
+        """One MPPI iteration from ``plant_state`` (world 0); returns absolute gripper targets (G, 3) m."""
+        t0 = time.perf_counter()
+        if self._use_graph:
+            key = (plant_state.positions.ptr, plant_state.velocities.ptr, plant_state.gripper_positions.ptr)
+            if self._graph is None or key != self._graph_key:
+                if self.iteration == 0 and self._graph is None:
+                    self._iterate(plant_state)  # warm-up: loads every kernel module before capture
+                    return self._finish(t0)
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._iterate(plant_state)
+                self._graph, self._graph_key = capture.graph, key
+            wp.capture_launch(self._graph)
+        else:
+            self._iterate(plant_state)
+        return self._finish(t0)
+
+    # ------------------------------------------------------------------ the iteration
+    def _finish(self, t0: float) -> np.ndarray:
+        cmd = self._command.numpy()[: self.num_grippers].astype(np.float64)
+        s = self._stats.numpy()
+        self.last_iteration_s = time.perf_counter() - t0
+        self.iteration += 1
+        self.last_stats = {
+            "cost_min": float(s[0]), "cost_mean": float(s[1]), "temperature": float(s[2]),
+            "ess": float(s[3]), "invalid_rollouts": float(s[4]), "cost_sample0": float(s[5]),
+            "iteration_s": self.last_iteration_s,
+        }  # fmt: skip
+        return cmd
+
+    def _iterate(self, plant_state: State) -> None:
+        """The whole iteration as launches on preallocated buffers (no host sync: capturable)."""
+        cfg, task, dev = self.config, self.task, self.device
+        w = task.weights
+        M, H, G, P = cfg.rollouts, cfg.horizon, self.num_grippers, task.num_points
+        self._cost.zero_()
+        self._peak_strain.fill_(-1.0e30)
+        self._peak_force.zero_()
+        reset_worlds(plant_state, self.state)
+        wp.launch(
+            K.sample_controls, dim=(M, G),
+            inputs=[self._lo, self._hi, self._axis_mask, int(cfg.seed), float(cfg.noise_std), float(cfg.noise_beta),
+                    float(cfg.rate_limit), self._zero_sample, float(w.control_rate), float(w.smoothness),
+                    self._counter, self._nominal, self._last_control, plant_state.gripper_positions],
+            outputs=[self._eps, self._targets, self._cost], device=dev,
+        )  # fmt: skip
+        for t in range(H):
+            self.solver.step(self.state, self.state, self._controls[t], cfg.dt)
+            weight = w.tracking + (w.terminal if t == H - 1 else 0.0)
+            wp.launch(
+                K.tracking_cost, dim=(M, P),
+                inputs=[self.model.tets, self._point_tet, self._point_weights, float(weight), self._goals,
+                        self.state.positions], outputs=[self._cost], device=dev,
+            )  # fmt: skip
+            if cfg.safety:
+                strain, force = self.solver.compute_diagnostics(self.state)
+                wp.launch(
+                    K.safety_cost, dim=M,
+                    inputs=[self._strain_soft, float(task.strain_limit), float(w.strain), self._force_soft,
+                            self._force_limit, self._force_weight, float(w.hard_penalty), strain, force],
+                    outputs=[self._peak_strain, self._peak_force, self._cost], device=dev,
+                )  # fmt: skip
+        wp.launch(
+            K.importance_weights, dim=1,
+            inputs=[float(cfg.temperature), self._ess_target, self._adaptive, self._cost],
+            outputs=[self._weights, self._stats], device=dev,
+        )  # fmt: skip
+        wp.launch(
+            K.update_nominal, dim=(H, G), inputs=[float(cfg.rate_limit), self._weights, self._eps],
+            outputs=[self._nominal], device=dev,
+        )  # fmt: skip
+        wp.launch(
+            K.command_and_shift, dim=G,
+            inputs=[self._lo, self._hi, self._fill_last, plant_state.gripper_positions],
+            outputs=[self._nominal, self._command, self._last_control, self._counter], device=dev,
+        )  # fmt: skip

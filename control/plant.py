@@ -1,0 +1,118 @@
+"""The plant: the "real" tissue (one world) that the controller drives, simulated with accurate settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from sim.scenes import Scene
+from sim.solver import XPBDSolver
+from sim.types import Control, State, make_control, make_state
+
+# Plant defaults: many iterations per substep so that each step is close to the converged implicit
+# step (a truncated XPBD solve is softer than the material; the plant should be the true material).
+PLANT_DT = 0.1  # s, one control step
+PLANT_SUBSTEPS = 10
+PLANT_ITERATIONS = 10
+SETTLE_TOLERANCE = 1e-6  # m: largest node motion in one step that counts as settled
+SETTLE_MAX_STEPS = 300
+
+
+class Plant:
+    """The tissue being controlled (W = 1), with its own material and accurate solver settings.
+
+    Args:
+        scene: the scene (grippers at ``scene.gripper_points``).
+        device: Warp device.
+        youngs_modulus / poisson_ratio: plant material (Pa, -); default the scene's.
+        substeps / iterations: solver settings of the plant.
+        dt: default control step, s.
+        settle: step with the grippers held still until the tissue rests under gravity; this settled
+            state is the initial state (``reset`` returns to it).
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        device: str = "cpu",
+        youngs_modulus: float | None = None,
+        poisson_ratio: float | None = None,
+        substeps: int = PLANT_SUBSTEPS,
+        iterations: int = PLANT_ITERATIONS,
+        dt: float = PLANT_DT,
+        settle: bool = True,
+    ) -> None:
+        kw = {}
+        if youngs_modulus is not None:
+            kw["youngs_modulus"] = float(youngs_modulus)
+        if poisson_ratio is not None:
+            kw["poisson_ratio"] = float(poisson_ratio)
+        self.scene = scene.with_material(**kw) if kw else scene
+        self.device = device
+        self.dt = float(dt)
+        self.model = self.scene.build(device=device)
+        self.solver = XPBDSolver(self.model, substeps=substeps, iterations=iterations)
+        self.state: State = make_state(self.model, 1)
+        self._control: Control = make_control(self.model, 1)
+        self.settle_steps = 0
+        if settle:
+            self.settle_steps = self._settle()
+        self._initial = make_state(self.model, 1)
+        self._initial.assign(self.state)
+        self.time = 0.0
+
+    @property
+    def num_grippers(self) -> int:
+        return self.model.num_grippers
+
+    def _settle(self) -> int:
+        prev = self.state.positions.numpy()[0].copy()
+        for k in range(1, SETTLE_MAX_STEPS + 1):
+            self.solver.step(self.state, self.state, self._control, self.dt)
+            x = self.state.positions.numpy()[0]
+            if not np.all(np.isfinite(x)):
+                raise FloatingPointError(f"the plant blew up while settling (step {k})")
+            if np.abs(x - prev).max() < SETTLE_TOLERANCE:
+                return k
+            prev = x.copy()
+        return SETTLE_MAX_STEPS
+
+    def reset(self) -> None:
+        """Back to the settled initial state, grippers at their grasp points."""
+        self.state.assign(self._initial)
+        wp.copy(self._control.gripper_targets, self._initial.gripper_positions)
+        self.time = 0.0
+
+    def step(self, gripper_targets: np.ndarray, dt: float | None = None) -> None:
+        """Move the grippers linearly to ``gripper_targets`` (G, 3) m over one control step of ``dt`` s."""
+        g = np.asarray(gripper_targets, np.float32).reshape(self.num_grippers, 3)
+        if not np.all(np.isfinite(g)):
+            raise ValueError("gripper targets must be finite")
+        self._control.gripper_targets.assign(g[None])
+        dt = self.dt if dt is None else float(dt)
+        self.solver.step(self.state, self.state, self._control, dt)
+        self.time += dt
+
+    def gripper_positions(self) -> np.ndarray:
+        """(G, 3) m."""
+        return self.state.gripper_positions.numpy()[0].astype(np.float64)
+
+    def positions(self) -> np.ndarray:
+        """(N, 3) m node positions."""
+        return self.state.positions.numpy()[0].astype(np.float64)
+
+    def points(self, tet: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """(P, 3) m: positions of material points embedded in tets ``tet`` (P,) with weights (P, 4)."""
+        nodes = self.model.tets_np[np.asarray(tet, int).reshape(-1)]
+        x = self.positions()
+        return np.einsum("pk,pkj->pj", np.asarray(weights, float).reshape(-1, 4), x[nodes])
+
+    def diagnostics(self) -> tuple[float, np.ndarray]:
+        """(peak max principal true strain over all tets, gripper reaction forces (G, 3) N)."""
+        strain, force = self.solver.compute_diagnostics(self.state)
+        return float(strain.numpy()[0].max()), force.numpy()[0, : self.num_grippers].astype(np.float64)
+
+    def is_finite(self) -> bool:
+        """False once the simulation produced NaN or inf (a numerical blow-up)."""
+        return bool(np.all(np.isfinite(self.state.positions.numpy())))
