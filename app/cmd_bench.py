@@ -1,0 +1,59 @@
+"""``tissue-mppi bench``: time per MPPI iteration against the number of rollouts (bench/bench_mppi.py)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from typing import Literal
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "bench_mppi.py"
+SCENES = ("patch", "liver")
+
+
+def bench_cmd(
+    device: str = "cpu",
+    scenes: tuple[str, ...] = SCENES,
+    rollouts: tuple[int, ...] = (),
+    schedules: tuple[Literal["serial", "parallel", "fused"], ...] = (),
+    modes: tuple[Literal["mppi", "sim"], ...] = ("mppi", "sim"),
+    reps: int = 0,
+    out: Path | None = None,
+) -> int:
+    """Time one MPPI iteration against M on the patch and the liver; print a table.
+
+    Solver settings are those of the accuracy runs (the controller's GPU configuration). The first
+    call and the CUDA graph capture are reported apart from the steady state.
+
+    Args:
+        device: cpu or cuda (cuda:0, ...).
+        scenes: scenes to time (patch, liver, triangulation).
+        rollouts: values of M (default 1 300 500 700 1000 4096 on CUDA, 8 32 on CPU).
+        schedules: solver schedules (default parallel and fused on CUDA, serial on CPU).
+        modes: mppi (whole iterations) and/or sim (the predictor alone).
+        reps: timed iterations per row (default 30 on CUDA, 3 on CPU).
+        out: folder for bench_mppi.json and bench_mppi.md.
+    """
+    import warp as wp
+
+    for s in scenes:
+        if s not in ("patch", "liver", "triangulation"):
+            raise SystemExit(f"error: --scenes: {s!r} is not one of patch, liver, triangulation")
+    if any(m < 1 for m in rollouts):
+        raise SystemExit(f"error: --rollouts must be >= 1, got {list(rollouts)}")
+    if reps < 0:
+        raise SystemExit(f"error: --reps must be >= 0 (0: default), got {reps}")
+    try:
+        wp.get_device(device)
+    except Exception:
+        names = [str(d) for d in wp.get_devices()]
+        raise SystemExit(f"error: --device {device!r} is not available here; devices: {names}") from None
+    if not BENCH.exists():
+        raise SystemExit(f"error: {BENCH} not found: `tissue-mppi bench` needs the source checkout (pip install -e .)")
+    spec = importlib.util.spec_from_file_location("bench_mppi", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rows = mod.run(scenes, rollouts or None, device, schedules or None, modes, reps or None, out)
+    print()
+    print(mod.describe(rows, mod.accuracy_settings()))
+    print(mod.table(rows))
+    return 1 if any(r.error for r in rows) else 0

@@ -1,0 +1,404 @@
+"""Time per MPPI iteration against the number of rollouts M, on the patch and the liver, CPU or CUDA.
+
+    python bench/bench_mppi.py --device cuda --scenes patch liver --rollouts 1 300 500 700 1000 4096
+    tissue-mppi bench --device cuda                       (same thing, through the CLI)
+
+Two modes, both with the accuracy runs' solver settings (``control.mppi.MPPIConfig.gpu()``: predictor
+substeps, iterations, control step, horizon Np):
+  * ``mppi``: one whole ``MPPI.command(plant_state)`` per iteration (reset, sampling, Np steps of the
+    batched solver with costs, weights, update, shift; the host reads back the command), on CUDA
+    captured once as a CUDA graph and replayed;
+  * ``sim``: the predictor alone (reset + Np solver steps + the per-step strain/force diagnostics),
+    a CUDA graph on CUDA: what the controller adds on top of the simulator.
+Each row reports the first call (module load / compile) and the graph capture apart from the steady
+state (median of ``reps`` iterations, p10-p90 beside it), the work (tet projections, FLOPs counted from
+the source) and the achieved fraction of the card's FP32 rate; on CUDA the card's FP32 rate and copy
+bandwidth are measured first (``ceilings``) and used as the limits. Prints a table; ``--out`` writes
+JSON (all fields) and a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import warp as wp  # noqa: E402
+
+# --- work counted per element operation (read off sim/kernels.py and Warp's native/svd.h) ---------
+# svd3 (McAdams et al. 2011: A^T A, 4 Jacobi sweeps x 3 conjugations of ~62 ops, quaternion -> V,
+# B = A V, sort, 3 Givens QR): ~1040 ops. One tet projection (solve_tet): F (54) + svd3 + R (45) +
+# deviatoric gradient and projection (~130) + second F (66) + det and cofactor (41) + hydrostatic
+# projection (~110) + sums (12): ~1500 ops. One diagnostic (tet_strain_and_forces): F + svd3 + stress
+# + nodal forces: ~1300 ops. Each mul, add, div or sqrt counts 1 (an FMA counts 2).
+FLOP_PER_TET_PROJECTION = 1500
+FLOP_PER_TET_DIAGNOSTIC = 1300
+# bytes touched per projection if nothing were cached: 4 indices, Dm^-1, volume, scale, 4 inverse
+# masses, 4 positions, 2 multipliers, E and nu read (140 B); 4 positions and 2 multipliers written (56 B).
+BYTES_PER_TET_PROJECTION = 196
+# datasheet FP32 (non-tensor) rates, TFLOP/s, and memory bandwidths, TB/s: leads only (measured below)
+DATASHEET = {"H200": (66.9, 4.8), "H100 PCIe": (51.2, 2.0), "H100": (66.9, 3.35)}
+
+DEFAULT_ROLLOUTS_CUDA = (1, 300, 500, 700, 1000, 4096)
+DEFAULT_ROLLOUTS_CPU = (8, 32)
+
+
+@dataclass
+class Row:
+    scene: str
+    mode: str  # "mppi" | "sim"
+    device: str  # the card / processor
+    schedule: str  # solver schedule: serial | parallel | fused
+    graph: bool
+    rollouts: int
+    horizon: int
+    substeps: int
+    iterations: int
+    nodes: int
+    tets: int
+    barrier_phases: int  # fused schedule: block-wide phases per iteration (the critical path)
+    first_s: float  # first iteration (module load / compile)
+    capture_s: float  # graph capture, apart (nan without a graph)
+    median_s: float  # steady state, per iteration
+    p10_s: float
+    p90_s: float
+    reps: int
+    tet_projections: float  # per iteration
+    gflop: float  # per iteration (counted)
+    achieved_tflops: float
+    fraction_of_fp32: float  # achieved / the card's FP32 limit (measured if available)
+    bound_s: float  # the arithmetic floor: counted FLOPs over the FP32 limit
+    error: str = ""
+
+
+# ---------------------------------------------------------------------------------------------------
+def accuracy_settings() -> dict:
+    """Solver settings of the accuracy runs: the controller's GPU configuration (M set per row)."""
+    try:
+        from control.mppi import MPPIConfig
+
+        cfg = MPPIConfig.gpu()
+        return {"horizon": cfg.horizon, "substeps": cfg.substeps, "iterations": cfg.iterations, "dt": cfg.dt,
+                "source": "control.mppi.MPPIConfig.gpu()"}  # fmt: skip
+    except ImportError:
+        return {"horizon": 10, "substeps": 2, "iterations": 2, "dt": 0.1, "source": "fallback (no control/)"}
+
+
+def card_name(device: str) -> str:
+    d = wp.get_device(device)
+    return d.name if d.is_cuda else f"CPU {platform.processor() or platform.machine()}"
+
+
+def datasheet_limits(device: str) -> tuple[float, float]:
+    """(FP32 TFLOP/s, TB/s) from the datasheet table, nan if the card is not in it."""
+    name = card_name(device)
+    for key, vals in DATASHEET.items():
+        if all(k in name for k in key.split()):
+            return vals
+    return float("nan"), float("nan")
+
+
+def measure_ceilings(device: str) -> dict:
+    """Measured FP32 rate (independent FMA chains) and device-to-device copy bandwidth (CUDA only)."""
+    if not wp.get_device(device).is_cuda:
+        return {}
+    props = wp.get_device(device)
+    threads = props.sm_count * 2048 * 4
+    n = 2048
+    seed = wp.full(1, 1.0, dtype=float, device=device)
+    out = wp.empty(threads, dtype=float, device=device)
+    wp.launch(_fma_chains, dim=threads, inputs=[n, 0.9999, 1.0e-4, seed, out], device=device)
+    wp.synchronize_device(device)
+    best = float("inf")
+    for _ in range(5):
+        t0 = time.perf_counter()
+        wp.launch(_fma_chains, dim=threads, inputs=[n, 0.9999, 1.0e-4, seed, out], device=device)
+        wp.synchronize_device(device)
+        best = min(best, time.perf_counter() - t0)
+    fp32 = 2.0 * 8 * n * threads / best * 1e-12
+    size = 1 << 28  # floats: 1 GiB
+    a = wp.full(size, 1.0, dtype=float, device=device)
+    b = wp.empty(size, dtype=float, device=device)
+    wp.copy(b, a)
+    wp.synchronize_device(device)
+    best = float("inf")
+    for _ in range(5):
+        t0 = time.perf_counter()
+        wp.copy(b, a)
+        wp.synchronize_device(device)
+        best = min(best, time.perf_counter() - t0)
+    del a, b
+    return {"fp32_tflops": fp32, "bandwidth_tbs": 2.0 * 4 * size / best * 1e-12}
+
+
+@wp.kernel
+def _fma_chains(n: int, b: float, c: float, seed: wp.array(dtype=float), out: wp.array(dtype=float)):
+    """8 independent FMA chains of length n per thread: 16 n FLOP per thread."""
+    i = wp.tid()
+    s = seed[0] + float(i) * 1.0e-9
+    a0 = s
+    a1 = s + 1.0
+    a2 = s + 2.0
+    a3 = s + 3.0
+    a4 = s + 4.0
+    a5 = s + 5.0
+    a6 = s + 6.0
+    a7 = s + 7.0
+    for _k in range(n):
+        a0 = a0 * b + c
+        a1 = a1 * b + c
+        a2 = a2 * b + c
+        a3 = a3 * b + c
+        a4 = a4 * b + c
+        a5 = a5 * b + c
+        a6 = a6 * b + c
+        a7 = a7 * b + c
+    out[i] = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7
+
+
+def phases_per_iteration(model, horizon: int, substeps: int, iterations: int) -> int:
+    """Block-wide barrier phases of the fused schedule per MPPI iteration (its critical path)."""
+    c_t = len(model.tet_colour_offsets) - 1
+    c_a = len(model.attach_colour_offsets) - 1
+    contact = int(np.isfinite(model.support_height))
+    return horizon * substeps * (3 + iterations * (c_t + c_a + contact))
+
+
+def bench_task(scene, model):
+    """A valid task: the surface vertex nearest the first gripper, goal 10 mm away (in-plane on the patch)."""
+    from control.task import Task
+
+    v = scene.surface_vertices
+    p = v[np.argmin(np.linalg.norm(v - scene.gripper_points[0], axis=1))]
+    return Task.from_points(scene, model, p[None], (p + np.array([0.0, 0.01, 0.0]))[None])
+
+
+def _times(fn, reps: int) -> list[float]:
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _work(model, M, settings, safety=True) -> tuple[float, float]:
+    H, S, it = settings["horizon"], settings["substeps"], settings["iterations"]
+    proj = float(M) * H * S * it * model.num_tets
+    diag = float(M) * H * model.num_tets if safety else 0.0
+    return proj, (proj * FLOP_PER_TET_PROJECTION + diag * FLOP_PER_TET_DIAGNOSTIC) * 1e-9
+
+
+def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: int, settings: dict,
+                    graph: bool | None = None) -> tuple[Row, object]:  # fmt: skip
+    """One MPPI configuration: build, first call, capture, then ``reps`` timed iterations."""
+    from control.mppi import MPPI, MPPIConfig
+    from sim.scenes import make_scene
+    from sim.types import make_state
+
+    scene = make_scene(scene_name)
+    cfg = MPPIConfig.gpu(rollouts=M, horizon=settings["horizon"], substeps=settings["substeps"],
+                         iterations=settings["iterations"], dt=settings["dt"], use_cuda_graph=graph)  # fmt: skip
+    probe = scene.build(device="cpu")
+    mppi = MPPI(scene, bench_task(scene, probe), cfg, device=device)
+    mppi.solver.schedule = schedule  # read by XPBDSolver.step at every call
+    plant = make_state(mppi.model, 1)
+    t_first = _times(lambda: mppi.command(plant), 1)[0]
+    t_second = _times(lambda: mppi.command(plant), 1)[0]  # on CUDA: capture + first replay
+    times = _times(lambda: mppi.command(plant), reps)
+    med = statistics.median(times)
+    use_graph = bool(getattr(mppi, "_use_graph", False))
+    return _row(scene_name, "mppi", device, schedule, use_graph, mppi.model, M, settings, t_first,
+                (t_second - med) if use_graph else float("nan"), times), mppi  # fmt: skip
+
+
+def bench_sim_case(scene_name: str, M: int, device: str, schedule: str, reps: int, settings: dict) -> Row:
+    """The predictor alone: reset + horizon solver steps + diagnostics, a CUDA graph on CUDA."""
+    from sim.scenes import make_scene
+    from sim.solver import XPBDSolver, reset_worlds
+    from sim.types import make_control, make_state
+
+    model = make_scene(scene_name).build(device=device)
+    solver = XPBDSolver(model, substeps=settings["substeps"], iterations=settings["iterations"], schedule=schedule)
+    plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)
+    H, dt = settings["horizon"], settings["dt"]
+
+    def rollout():
+        reset_worlds(plant, state)
+        for _ in range(H):
+            solver.step(state, state, ctl, dt)
+            solver.compute_diagnostics(state)
+
+    is_cuda = wp.get_device(device).is_cuda
+
+    def once():
+        rollout()
+        wp.synchronize_device(device)
+
+    t_first = _times(once, 1)[0]
+    capture = float("nan")
+    if is_cuda:
+        t0 = time.perf_counter()
+        with wp.ScopedCapture(device=device) as cap:
+            rollout()
+        capture = time.perf_counter() - t0
+        graph = cap.graph
+
+        def once():  # noqa: F811
+            wp.capture_launch(graph)
+            wp.synchronize_device(device)
+
+        once()
+    times = _times(once, reps)
+    return _row(scene_name, "sim", device, schedule, is_cuda, model, M, settings, t_first, capture, times)
+
+
+_LIMITS: dict = {}
+
+
+def _row(scene, mode, device, schedule, graph, model, M, settings, t_first, capture, times) -> Row:
+    proj, gflop = _work(model, M, settings)
+    med = statistics.median(times)
+    tflops = gflop / med * 1e-3
+    peak = _LIMITS.get("fp32_tflops", float("nan"))
+    return Row(
+        scene=scene, mode=mode, device=card_name(device), schedule=schedule, graph=bool(graph), rollouts=M,
+        horizon=settings["horizon"], substeps=settings["substeps"], iterations=settings["iterations"],
+        nodes=model.num_nodes, tets=model.num_tets,
+        barrier_phases=phases_per_iteration(model, settings["horizon"], settings["substeps"], settings["iterations"]),
+        first_s=t_first, capture_s=capture, median_s=med, p10_s=float(np.percentile(times, 10)),
+        p90_s=float(np.percentile(times, 90)), reps=len(times), tet_projections=proj, gflop=gflop,
+        achieved_tflops=tflops, fraction_of_fp32=tflops / peak if peak == peak else float("nan"),
+        bound_s=gflop / (peak * 1e3) if peak == peak else float("nan"),
+    )  # fmt: skip
+
+
+def _failed(scene, mode, device, schedule, M, settings, err: BaseException) -> Row:
+    nan = float("nan")
+    return Row(scene, mode, card_name(device), schedule, False, M, settings["horizon"], settings["substeps"],
+               settings["iterations"], 0, 0, 0, nan, nan, nan, nan, nan, 0, nan, nan, nan, nan, nan,
+               error=f"{type(err).__name__}: {err}"[:300])  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------------
+def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, modes=("mppi", "sim"),
+        reps=None, out: Path | None = None, quiet=False) -> list[Row]:  # fmt: skip
+    """Benchmark every (scene, mode, schedule, M); failures become rows with ``error`` set, not crashes."""
+    is_cuda = wp.get_device(device).is_cuda
+    rollouts = tuple(rollouts or (DEFAULT_ROLLOUTS_CUDA if is_cuda else DEFAULT_ROLLOUTS_CPU))
+    schedules = tuple(schedules or (("parallel", "fused") if is_cuda else ("serial",)))
+    reps = int(reps or (30 if is_cuda else 3))
+    settings = accuracy_settings()
+    have_mppi = True
+    try:
+        import control.mppi  # noqa: F401
+    except ImportError:
+        have_mppi = False
+    _LIMITS.clear()
+    fp32, bw = datasheet_limits(device)
+    _LIMITS.update(fp32_tflops=fp32, bandwidth_tbs=bw, limits_source="datasheet")
+    if is_cuda:
+        measured = measure_ceilings(device)
+        if measured:
+            _LIMITS.update(measured, limits_source="measured")
+    rows: list[Row] = []
+    for scene in scenes:
+        for mode in modes:
+            if mode == "mppi" and not have_mppi:
+                continue
+            for schedule in schedules:
+                for M in rollouts:
+                    try:
+                        if mode == "mppi":
+                            row, _ = bench_mppi_case(scene, M, device, schedule, reps, settings)
+                        else:
+                            row = bench_sim_case(scene, M, device, schedule, reps, settings)
+                    except Exception as e:  # a failing configuration is reported, the rest still runs
+                        row = _failed(scene, mode, device, schedule, M, settings, e)
+                    rows.append(row)
+                    if not quiet:
+                        print(_line(row), flush=True)
+    if out is not None:
+        write(rows, out, settings)
+    return rows
+
+
+HEADER = ("scene", "mode", "sched", "graph", "M", "first s", "capture ms", "ms/iter", "p10-p90 ms",
+          "M tet proj/s", "TFLOP/s", "% FP32", "floor ms")  # fmt: skip
+
+
+def _cells(r: Row) -> list[str]:
+    if r.error:
+        return [r.scene, r.mode, r.schedule, "-", str(r.rollouts), "FAILED", r.error[:60], "", "", "", "", "", ""]
+    ms = r.median_s * 1e3
+    return [r.scene, r.mode, r.schedule, "yes" if r.graph else "no", str(r.rollouts), f"{r.first_s:.2f}",
+            "-" if r.capture_s != r.capture_s else f"{r.capture_s * 1e3:.1f}", f"{ms:.3f}" if ms < 10 else f"{ms:.1f}",
+            f"{r.p10_s * 1e3:.3g}-{r.p90_s * 1e3:.3g}", f"{r.tet_projections / r.median_s * 1e-6:.4g}",
+            f"{r.achieved_tflops:.3f}", "-" if r.fraction_of_fp32 != r.fraction_of_fp32 else
+            f"{100 * r.fraction_of_fp32:.1f}", "-" if r.bound_s != r.bound_s else f"{r.bound_s * 1e3:.3f}"]  # fmt: skip
+
+
+def _line(r: Row) -> str:
+    return " | ".join(_cells(r))
+
+
+def table(rows: list[Row]) -> str:
+    """Markdown table of the rows."""
+    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
+    lines += ["| " + " | ".join(_cells(r)) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write(rows: list[Row], out: Path, settings: dict) -> None:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"settings": settings, "limits": dict(_LIMITS), "flop_per_tet_projection": FLOP_PER_TET_PROJECTION,
+            "flop_per_tet_diagnostic": FLOP_PER_TET_DIAGNOSTIC, "warp": wp.__version__,
+            "machine": platform.platform()}  # fmt: skip
+    (out / "bench_mppi.json").write_text(json.dumps({"meta": meta, "rows": [dataclasses.asdict(r) for r in rows]},
+                                                    indent=1, default=float))  # fmt: skip
+    (out / "bench_mppi.md").write_text(describe(rows, settings) + "\n\n" + table(rows) + "\n")
+
+
+def describe(rows: list[Row], settings: dict) -> str:
+    dev = rows[0].device if rows else "?"
+    lim = _LIMITS
+    return (f"MPPI iteration benchmark on {dev} (warp {wp.__version__}); solver settings from {settings['source']}: "
+            f"horizon {settings['horizon']}, substeps {settings['substeps']}, iterations {settings['iterations']}, "
+            f"dt {settings['dt']} s. FP32 limit {lim.get('fp32_tflops', float('nan')):.1f} TFLOP/s, copy bandwidth "
+            f"{lim.get('bandwidth_tbs', float('nan')):.2f} TB/s ({lim.get('limits_source', '?')}). Work counted: "
+            f"{FLOP_PER_TET_PROJECTION} FLOP per tet projection, {FLOP_PER_TET_DIAGNOSTIC} per diagnostic; "
+            f"'floor' = counted FLOPs / FP32 limit.")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--scenes", nargs="+", default=["patch", "liver"])
+    p.add_argument("--rollouts", nargs="+", type=int, default=None)
+    p.add_argument("--schedules", nargs="+", default=None, choices=["serial", "parallel", "fused"])
+    p.add_argument("--modes", nargs="+", default=["mppi", "sim"], choices=["mppi", "sim"])
+    p.add_argument("--reps", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args(argv)
+    rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out)
+    print()
+    print(describe(rows, accuracy_settings()))
+    print(table(rows))
+    return 1 if any(r.error for r in rows) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
