@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 from typing import Literal
 
@@ -51,6 +52,7 @@ def bench_cmd(
         raise SystemExit(f"error: {BENCH} not found: `tissue-mppi bench` needs the source checkout (pip install -e .)")
     spec = importlib.util.spec_from_file_location("bench_mppi", BENCH)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["bench_mppi"] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
     rows = mod.run(scenes, rollouts or None, device, schedules or None, modes, reps or None, out)
     print()
