@@ -37,6 +37,8 @@ if str(ROOT) not in sys.path:
 
 import warp as wp  # noqa: E402
 
+import sim  # noqa: E402, F401  (sets Warp's kernel cache before Warp initialises)
+
 # --- work counted per element operation (read off sim/kernels.py and Warp's native/svd.h) ---------
 # svd3 (McAdams et al. 2011: A^T A, 4 Jacobi sweeps x 3 conjugations of ~62 ops, quaternion -> V,
 # B = A V, sort, 3 Givens QR): ~1040 ops. One tet projection (solve_tet): F (54) + svd3 + R (45) +

@@ -1,0 +1,109 @@
+"""The GPU path, checked on CPU where Warp allows it.
+
+* The fused schedule (one launch per control step, one thread block per world, block barriers
+  between colours; sim/solver_gpu.py) computes the Gauss-Seidel step of the serial reference. On CPU
+  the block's lanes run as Warp's cooperative fibers (``wp.config.enable_cpu_blocks``), which run a
+  lane until it reaches a barrier: a missing barrier reorders projections and changes the result,
+  so this test can fail.
+* The fused kernel compiles for sm_90 (Hopper) with Warp's NVRTC, no GPU needed.
+* On CUDA only: fused == parallel, and a captured CUDA graph replays the step exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from sim.scenes import make_scene
+from sim.solver import XPBDSolver
+from sim.types import make_control, make_state
+
+CUDA = wp.is_cuda_available()
+
+
+@pytest.fixture
+def cpu_blocks():
+    old = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    yield
+    wp.config.enable_cpu_blocks = old
+
+
+def _run(model, schedule: str, device: str, block_dim: int | None = None, steps: int = 3, worlds: int = 3):
+    """Positions (W, N, 3) after ``steps`` control steps with the grippers moving differently per world."""
+    solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule)
+    solver.fused_block_dim = block_dim
+    state, ctl = make_state(model, worlds), make_control(model, worlds)
+    g0 = ctl.gripper_targets.numpy()
+    push = np.array([0.004, -0.002, 0.001], np.float32)
+    for k in range(1, steps + 1):
+        ctl.gripper_targets.assign(g0 + push * k * np.arange(1, worlds + 1, dtype=np.float32)[:, None, None])
+        solver.step(state, state, ctl, 0.05)
+    return state.positions.numpy(), state.velocities.numpy()
+
+
+@pytest.mark.parametrize("scene", ["patch", "liver"])
+def test_fused_matches_serial_on_cpu_fibers(scene, cpu_blocks):
+    # per-world material (P == W) exercises the w % P indexing of the fused kernel too
+    model = make_scene(scene).build("cpu").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
+    x_ref, v_ref = _run(model, "serial", "cpu")
+    x, v = _run(model, "fused", "cpu", block_dim=8)
+    assert np.all(np.isfinite(x))
+    moved = np.abs(x_ref - model.rest_positions_np).max()
+    assert moved > 1e-3  # the grippers really deformed the tissue
+    # same element operations in the same colour order: identical up to rounding
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-6 * max(moved, 1.0))
+    np.testing.assert_allclose(v, v_ref, rtol=0, atol=1e-4 * max(np.abs(v_ref).max(), 1.0))
+
+
+def test_fused_schedule_refused_for_jacobi():
+    model = make_scene("patch").build("cpu")
+    with pytest.raises(ValueError, match="fused"):
+        XPBDSolver(model, method="jacobi", schedule="fused")
+
+
+def test_fused_kernel_compiles_for_hopper(tmp_path):
+    import sim.solver_gpu as sg
+
+    module = wp.get_module(sg.__name__)
+    old = module.options.get("block_dim")
+    module.options["block_dim"] = 128
+    try:
+        paths = wp.compile_aot_module(sg, arch=90, module_dir=tmp_path, use_ptx=False)
+    except Exception as e:  # no NVRTC in this Warp build
+        pytest.skip(f"cannot compile CUDA here: {e}")
+    finally:
+        module.options["block_dim"] = old
+    assert paths and all(p.exists() and p.stat().st_size > 0 for p in paths)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("scene", ["patch", "liver"])
+def test_fused_matches_parallel_on_cuda(scene):
+    model = make_scene(scene).build("cuda")
+    x_ref, _ = _run(model, "parallel", "cuda")
+    x, _ = _run(model, "fused", "cuda")
+    moved = np.abs(x_ref - model.rest_positions_np).max()
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-5 * max(moved, 1.0))
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("schedule", ["parallel", "fused"])
+def test_graph_capture_replays_the_step(schedule):
+    model = make_scene("liver").build("cuda")
+    solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule)
+    W = 4
+    ctl = make_control(model, W)
+    ctl.gripper_targets.assign(ctl.gripper_targets.numpy() + np.float32(0.003))
+    direct, graphed = make_state(model, W), make_state(model, W)
+    solver.step(direct, direct, ctl, 0.05)  # also loads the modules before capture
+    solver.step(direct, direct, ctl, 0.05)
+    start = make_state(model, W)
+    graphed.assign(start)
+    with wp.ScopedCapture(device="cuda") as cap:
+        solver.step(graphed, graphed, ctl, 0.05)
+    graphed.assign(start)  # capture does not execute; replay twice from the start
+    wp.capture_launch(cap.graph)
+    wp.capture_launch(cap.graph)
+    np.testing.assert_allclose(graphed.positions.numpy(), direct.positions.numpy(), rtol=0, atol=1e-6)
