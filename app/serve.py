@@ -1,0 +1,233 @@
+"""``tissue-mppi serve`` (the default command): the web app on viser.
+
+Wiring: ``Session`` (plant + controller + targets, one background thread) -> ``Snapshot`` ->
+``SceneView`` (3-D scene) and ``Panel`` (GUI, plots), pushed by the render loop here at ``fps``
+frames per second. Between two plant states the displayed mesh is interpolated linearly over the
+measured interval between them, so the motion stays smooth while an MPPI iteration takes longer
+than a frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from app.gui import Panel, notify
+from app.scene_view import SceneView
+from app.session import Session, Snapshot
+
+SCENES = ("patch", "liver", "triangulation")
+
+
+class App:
+    """One viser server showing one session (every tab shares both)."""
+
+    def __init__(self, server: viser.ViserServer, session: Session, *, scene_options: tuple[str, ...] = SCENES,
+                 record_path: Path | None = None, fps: float = 20.0) -> None:  # fmt: skip
+        self.server = server
+        self.session = session
+        self.fps = float(fps)
+        self.view = SceneView(server, session)
+        self.record_path = record_path
+        self._serializer = None
+        self._last_frame = time.perf_counter()
+        self.panel = Panel(server, session, scene_options, on_heatmap=self._heatmap, on_record=self._record)
+        self._note_seq = 0
+        self._shown: Snapshot | None = None
+        self._from = self._to = None
+        self._t_from = 0.0
+        self._interval = 0.1
+        self._last_version = -1
+        self._last_panel = 0.0
+        self.frames_pushed = 0
+        self._framed_scene = -1
+        server.scene.on_click()(self._on_click)
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_click(self, event) -> None:
+        """A click in the 3-D view: ray-cast the current deformed surface (never blocks the loop)."""
+        from app.picking import pick_vertex
+
+        mode = self.panel.click_mode.value
+        if mode == "camera only":
+            return
+        snap = self.session.snapshot
+        if snap is None:
+            return
+        hit = pick_vertex(np.asarray(event.ray_origin), np.asarray(event.ray_direction), snap.surface,
+                          self.session.scene.surface_faces)  # fmt: skip
+        if hit is None:
+            return  # a click on empty space does nothing
+        vertex, _ = hit
+        if mode == "pick target":
+            ok, msg = self.session.add_target_vertex(vertex)
+        else:
+            ok, msg = self.session.pick_grasp_vertex(vertex)
+        notify(self.server, "Picked" if ok else "Not allowed", msg, "info" if ok else "warning", event.client)
+
+    def _heatmap(self, on: bool) -> None:
+        self.view.heatmap = on
+
+    def _record(self, on: bool, client=None) -> None:
+        if on and self._serializer is None:
+            self._serializer = self.server.get_scene_serializer()
+            notify(self.server, "Recording", "the scene is being recorded", "info", client)
+        elif not on and self._serializer is not None:
+            path = self.save_recording()
+            notify(self.server, "Recording saved", str(path), "success", client)
+
+    def save_recording(self) -> Path:
+        """Stop recording and write the .viser file (``record_path`` or a timestamped name)."""
+        ser, self._serializer = self._serializer, None
+        path = self.record_path or Path(f"tissue-mppi-{time.strftime('%Y%m%d-%H%M%S')}.viser")
+        path.write_bytes(ser.serialize())
+        return path
+
+    @property
+    def recording(self) -> bool:
+        return self._serializer is not None
+
+    # ------------------------------------------------------------------ render loop
+    def _interpolated(self, snap: Snapshot, now: float) -> Snapshot:
+        if snap.version != self._last_version:
+            if self._to is not None and self._to.scene_version == snap.scene_version:
+                shown = self._current(now)
+                self._from = shown
+                self._interval = 0.7 * self._interval + 0.3 * min(2.0, max(1e-3, now - self._t_from))
+            else:
+                self._from = snap
+            self._to = snap
+            self._t_from = now
+            self._last_version = snap.version
+        return self._current(now)
+
+    def _current(self, now: float) -> Snapshot:
+        a, b = self._from, self._to
+        if a is b or a.surface.shape != b.surface.shape or a.targets.shape != b.targets.shape:
+            return b
+        s = min(1.0, (now - self._t_from) / self._interval)
+        mix = lambda x, y: x + s * (y - x)
+        return dataclasses.replace(b, surface=mix(a.surface, b.surface), targets=mix(a.targets, b.targets),
+                                   grippers=mix(a.grippers, b.grippers))  # fmt: skip
+
+    def frame(self) -> None:
+        """Push one frame: scene, status and plots (4 Hz), notifications, recording clock."""
+        now = time.perf_counter()
+        snap = self.session.snapshot
+        if snap is not None:
+            shown = self._interpolated(snap, now)
+            self.view.sync(shown)
+            self.frames_pushed += 1
+            if self.view.scene_version != self._framed_scene:
+                self.view.frame_camera()
+                self._framed_scene = self.view.scene_version
+            if now - self._last_panel > 0.25:
+                self.panel.update(snap)
+                self._last_panel = now
+        for seq, title, body, level in self.session.notifications_since(self._note_seq):
+            notify(self.server, title, body, level)
+            self._note_seq = seq
+        if self._serializer is not None:
+            self._serializer.insert_sleep(now - self._last_frame)
+        self._last_frame = now
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Frames at ``fps`` until interrupted (or for ``duration_s``)."""
+        t_end = None if duration_s is None else time.perf_counter() + duration_s
+        period = 1.0 / self.fps
+        while t_end is None or time.perf_counter() < t_end:
+            t0 = time.perf_counter()
+            try:
+                self.frame()
+            except Exception as e:  # a drawing error must not end the server
+                import traceback
+
+                traceback.print_exc()
+                notify(self.server, "Display error", f"{type(e).__name__}: {e}", "error")
+            time.sleep(max(0.0, period - (time.perf_counter() - t0)))
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def make_app(scene: str = "liver", *, device: str | None = None, host: str = "127.0.0.1", port: int = 8080,
+             record: Path | None = None, scenario: Path | None = None, realtime: bool = True) -> App:  # fmt: skip
+    """Build the server, the session and the app (not yet running)."""
+    import sim
+    from app import backend
+
+    dev = device or sim.default_device()
+    settings = backend.default_settings(dev)
+    factory = backend.make_controller if backend.control_available() else None
+    initial_targets: list = []
+    if scenario is not None:
+        from app.scenario_adapter import load_for_app
+
+        scene, settings, initial_targets, dev = load_for_app(scenario, settings, device)
+    if scene not in SCENES and not Path(scene).suffix:
+        raise SystemExit(f"error: --scene {scene!r} is not one of {SCENES} nor a mesh path (.obj/.stl/.ply/.msh/.vtk)")
+    try:
+        session = Session(scene, device=dev, settings=settings, controller_factory=factory,
+                          plant_factory=backend.make_plant, realtime=realtime)  # fmt: skip
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"error: cannot load scene {scene!r}: {e}") from None
+    for point, goal in initial_targets:
+        session.add_target_point(point, goal)
+    while not _port_free(host, port) and port < 65535:
+        port += 1
+    server = viser.ViserServer(host=host, port=port, verbose=False, label="tissue-mppi")
+    options = SCENES if scene in SCENES else (*SCENES, scene)
+    app = App(server, session, scene_options=options, record_path=record)
+    if record is not None:
+        app._record(True)
+    return app
+
+
+def serve(
+    scene: str = "liver",
+    scenario: Path | None = None,
+    device: str | None = None,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    record: Path | None = None,
+    duration_s: float | None = None,
+) -> int:
+    """Serve the web app: live tissue, pick targets, drag goals, teleoperate, hand over to MPPI.
+
+    Args:
+        scene: patch, liver, triangulation, or a mesh path (.obj/.stl/.ply/.msh/.vtk).
+        scenario: a scenario TOML (scene, targets, goals, controller settings) to start from.
+        device: cpu or cuda (default: cuda when a GPU is present, else cpu).
+        host: address to bind (localhost unless you say otherwise).
+        port: port to serve on (the next free one is taken if it is busy).
+        record: record the scene to this .viser file (written when recording stops or the server exits).
+        duration_s: stop after this many seconds (default: run until Ctrl-C).
+    """
+    app = make_app(scene, device=device, host=host, port=port, record=record, scenario=scenario)
+    srv, session = app.server, app.session
+    shown_host = "localhost" if host in ("127.0.0.1", "localhost") else host
+    print(f"tissue-mppi: scene {session.scene.name} on device {session.device} "
+          f"({'GPU' if session.device.startswith('cuda') else 'CPU'})", flush=True)  # fmt: skip
+    print(f"tissue-mppi: open http://{shown_host}:{srv.get_port()}", flush=True)
+    session.start()
+    try:
+        app.run(duration_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.close()
+        if app.recording:
+            print(f"tissue-mppi: recording written to {app.save_recording()}", flush=True)
+        srv.stop()
+    return 0
