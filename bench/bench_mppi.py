@@ -332,8 +332,8 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
                     rows.append(row)
                     if not quiet:
                         print(_line(row), flush=True)
-    if out is not None:
-        write(rows, out, settings)
+                    if out is not None:  # after every row: a run cut short by a timeout keeps its rows
+                        write(rows, out, settings)
     return rows
 
 
