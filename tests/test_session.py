@@ -1,0 +1,232 @@
+"""Session logic without a browser: teleop, hand-over, pause, reset, retarget, bad input, blow-ups.
+
+The controller here is a stand-in (a proportional law recorded by the test), so these tests check
+the session's bookkeeping, not MPPI; MPPI itself is tested in the controller's tests and in the
+browser end-to-end test.
+"""
+
+import numpy as np
+import pytest
+
+from app.backend import SimPlant
+from app.session import Session, Settings
+
+
+class FakeController:
+    """Moves each gripper by the mean target error (the session applies the rate limit)."""
+
+    def __init__(self, scene, plant, targets, settings, log):
+        self.targets = targets
+        self.log = log
+        self.goals = None
+        log.append(("built", plant.gripper_positions().copy(), plant.positions().copy()))
+
+    def set_goals(self, goals):
+        self.goals = np.array(goals)
+        self.log.append(("goals", self.goals.copy()))
+
+    def command(self, plant):
+        x = plant.positions()
+        y = np.stack([t.weights @ x[plant.model.tets_np[t.tet]] for t in self.targets])
+        self.log.append(("command", plant.gripper_positions().copy()))
+        return plant.gripper_positions() + (self.goals - y).mean(axis=0)
+
+
+def _make(log=None, **settings):
+    log = [] if log is None else log
+    factory = lambda sc, plant, targets, s: FakeController(sc, plant, targets, s, log)
+    return Session("patch", settings=Settings(**settings), controller_factory=factory, realtime=False), log
+
+
+def _free_top_vertex(s, xy):
+    V = s.scene.surface_vertices
+    top = np.where((V[:, 2] > V[:, 2].max() - 1e-9) & ~s._vertex_clamped)[0]
+    return int(top[np.argmin(np.linalg.norm(V[top, :2] - xy, axis=1))])
+
+
+def test_teleop_moves_gripper_at_rate_limit_and_in_plane():
+    s, _ = _make(rate_limit_mm=1.0)
+    g0 = s.step_once().grippers[0].copy()
+    s.request_gripper(0, g0 + [0.005, 0.0, 0.003])  # z ignored on the planar patch
+    assert s.mode == "teleop"
+    g1 = s.step_once().grippers[0]
+    np.testing.assert_allclose(g1 - g0, [0.001, 0.0, 0.0], atol=1e-6)
+    for _ in range(6):
+        snap = s.step_once()
+    np.testing.assert_allclose(snap.grippers[0], g0 + [0.005, 0.0, 0.0], atol=1e-6)
+    assert np.abs(snap.surface - s.scene.surface_vertices).max() > 1e-3  # the tissue followed
+    s.release_gripper(0)
+    assert s.mode == "idle"
+
+
+def test_clamped_vertex_refused_and_goal_clamped_to_workspace():
+    s, _ = _make()
+    clamped = int(np.where(s._vertex_clamped)[0][0])
+    ok, msg = s.add_target_vertex(clamped)
+    assert not ok and "clamped" in msg
+    assert s.targets == []
+    ok, msg = s.add_target_vertex(10**6)
+    assert not ok and "not on the surface" in msg
+    v = _free_top_vertex(s, [0.02, 0.0])
+    assert s.add_target_vertex(v)[0]
+    assert not s.add_target_vertex(v)[0]  # already a target
+    lo, hi = s.scene.workspace
+    q, clamped_flag = s.set_goal(0, [1.0, -1.0, 0.3])
+    assert clamped_flag
+    np.testing.assert_allclose(q, [hi[0], lo[1], s.scene.surface_vertices[v][2]])
+    assert any("clamped" in n[2] for n in s.notifications_since(0))
+    q, clamped_flag = s.set_goal(0, [0.03, 0.01, 0.2])  # in the box: only z is pinned (in-plane)
+    assert not clamped_flag and q[2] == pytest.approx(s.scene.surface_vertices[v][2])
+
+
+def test_handover_without_reset_then_pause_retarget_and_reset():
+    s, log = _make(rate_limit_mm=1.0)
+    s.step_once()
+    assert not s.start_autonomy()[0]  # no target yet
+    v = _free_top_vertex(s, [0.03, 0.0])
+    assert s.add_target_vertex(v)[0]
+    rest_v = s.scene.surface_vertices[v]
+    s.set_goal(0, rest_v + [0.008, 0.004, 0.0])
+    # teleop first: the hand moves the gripper 3 mm
+    g0 = s.snapshot.grippers[0].copy()
+    s.request_gripper(0, g0 + [0.003, 0.0, 0.0])
+    for _ in range(4):
+        s.step_once()
+    s.release_gripper(0)
+    before = s.plant.positions().copy()
+    grip_before = s.plant.gripper_positions().copy()
+    ok, _ = s.start_autonomy()
+    assert ok and s.mode == "autonomy"
+    s.step_once()
+    built = [e for e in log if e[0] == "built"][-1]
+    np.testing.assert_allclose(built[1], grip_before)  # hand-over from the current state
+    np.testing.assert_allclose(built[2], before)  # no reset
+    assert not np.allclose(before, s.plant.model.rest_positions_np, atol=1e-4)  # the hand really moved it
+    for _ in range(3):
+        snap = s.step_once()
+    assert snap.iteration == 4 and snap.mode == "autonomy"
+    err_before = snap.errors_mm[0]
+    # retarget on the fly: the controller sees the new goal at its next iteration
+    new_goal, _ = s.set_goal(0, rest_v + [0.006, -0.004, 0.0])
+    s.step_once()
+    np.testing.assert_allclose([e for e in log if e[0] == "goals"][-1][1][0], new_goal)
+    # pause: iterations stop
+    s.pause()
+    it = s.snapshot.iteration
+    s.step_once()
+    s.step_once()
+    assert s.mode == "idle" and s.snapshot.iteration == it
+    assert err_before > 0
+    # reset: back to the rest state, targets and goals kept
+    s.reset_scene()
+    snap = s.step_once()
+    assert len(snap.targets) == 1 and snap.mode == "idle" and snap.iteration == 0
+    np.testing.assert_allclose(snap.goals[0], new_goal)
+    np.testing.assert_allclose(snap.grippers[0], g0, atol=1e-6)
+
+
+def test_autonomy_converges_and_stops_by_itself():
+    s, _ = _make(rate_limit_mm=2.0, tolerance_mm=1.0)
+    s.step_once()
+    v = _free_top_vertex(s, [0.04, 0.0])
+    s.add_target_vertex(v)
+    s.set_goal(0, s.snapshot.surface[v] + [0.004, 0.0, 0.0])
+    s.start_autonomy()
+    for _ in range(60):
+        snap = s.step_once()
+        if snap.mode != "autonomy":
+            break
+    assert snap.success is True and "converged" in snap.message
+    assert snap.errors_mm[0] < 1.0
+    assert any(n[1] == "Autonomy finished" for n in s.notifications_since(0))
+
+
+def test_unreachable_goal_stops_at_iteration_limit():
+    s, _ = _make(max_iterations=3, rate_limit_mm=0.5)
+    s.step_once()
+    v = _free_top_vertex(s, [0.0, 0.02])
+    s.add_target_vertex(v)
+    s.set_goal(0, s.scene.surface_vertices[v] + [0.03, 0.03, 0.0])  # too far for 3 steps of 0.5 mm
+    s.start_autonomy()
+    for _ in range(5):
+        snap = s.step_once()
+    assert snap.mode == "idle" and snap.success is False and snap.iteration == 3
+    assert "iteration limit" in snap.message
+
+
+def test_taking_a_gripper_pauses_autonomy():
+    s, _ = _make()
+    s.step_once()
+    v = _free_top_vertex(s, [0.03, 0.0])
+    s.add_target_vertex(v)
+    s.set_goal(0, s.snapshot.surface[v] + [0.01, 0.0, 0.0])
+    s.start_autonomy()
+    s.step_once()
+    s.request_gripper(0, s.snapshot.grippers[0] + [0.0, 0.002, 0.0])
+    assert s.mode == "teleop"
+    it = s.snapshot.iteration
+    s.step_once()
+    assert s.snapshot.iteration == it
+    assert any("paused" in n[1].lower() for n in s.notifications_since(0))
+
+
+class ExplodingPlant(SimPlant):
+    """A plant that produces NaN once, on its third step (a numerical blow-up)."""
+
+    steps = 0
+
+    def step(self, targets):
+        super().step(targets)
+        ExplodingPlant.steps += 1
+        if ExplodingPlant.steps == 3:
+            x = self.state.positions.numpy()
+            x[0, 0] = np.nan
+            self.state.positions.assign(x)
+
+
+def test_blow_up_resets_with_a_notification_and_keeps_running():
+    ExplodingPlant.steps = 0
+    s = Session("patch", plant_factory=lambda sc, dev, e: ExplodingPlant(sc, device=dev), realtime=False)
+    g0 = s.step_once().grippers[0].copy()
+    s.request_gripper(0, g0 + [0.002, 0.0, 0.0])
+    for _ in range(5):
+        snap = s.step_once()
+    assert np.all(np.isfinite(snap.surface))
+    notes = s.notifications_since(0)
+    assert any("blow-up" in n[1] for n in notes)
+    assert snap.mode == "idle"
+
+
+def test_bad_settings_name_the_key():
+    s, _ = _make()
+    with pytest.raises(ValueError, match="rollouts"):
+        s.update_settings(rollouts=0)
+    with pytest.raises(ValueError, match="unknown setting 'bogus'"):
+        s.update_settings(bogus=1)
+    assert s.update_settings(horizon=4).horizon == 4
+
+
+def test_stiffness_change_keeps_the_deformation():
+    s, _ = _make()
+    g0 = s.step_once().grippers[0].copy()
+    s.request_gripper(0, g0 + [0.004, 0.0, 0.0])
+    for _ in range(5):
+        s.step_once()
+    before = s.plant.positions().copy()
+    s.update_settings(youngs_modulus=40e3)
+    s.step_once()
+    assert s.plant.youngs_modulus == pytest.approx(40e3)
+    assert np.abs(s.plant.positions() - before).max() < 1e-3  # one step on, not back at rest
+    assert np.abs(s.plant.positions() - s.plant.model.rest_positions_np).max() > 1e-3
+
+
+def test_thread_runs_and_closes():
+    s, _ = _make()
+    s.start()
+    import time
+
+    t0 = time.time()
+    while (s.snapshot is None or s.snapshot.version < 3) and time.time() - t0 < 10:
+        time.sleep(0.05)
+    s.close()
+    assert s.snapshot.version >= 3
