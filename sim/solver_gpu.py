@@ -9,12 +9,17 @@ node, so they do not race), and a block-wide barrier separates colours. The elem
 the very ``@wp.func`` functions of ``sim/kernels.py``, in the same colour order, so the result is
 the serial / parallel Gauss-Seidel result to rounding (bit-identical on CPU).
 
-State stays in global memory (a world is a few kB and stays in L1/L2). The barrier is
+State stays in global memory (a world is a few kB and stays in L1/L2), or, with
+``solver.fused_shared = True``, the positions (the data every phase reads and writes) sit in the
+block's shared memory for the step (``step_worlds_fused_shared``). The barrier is
 ``__syncthreads()`` on CUDA; on CPU it is Warp's cooperative-fiber barrier when
 ``wp.config.enable_cpu_blocks`` is True (that is how the tests check the barriers), otherwise the
 CPU block has one lane and the kernel is the serial kernel.
 
 Launch: ``wp.launch_tiled(step_worlds_fused, dim=[W], block_dim=B)``; ``w, lane = wp.tid()``.
+The per-iteration critical path is the number of barrier phases (substeps x (3 + iterations x
+(tet colours + attachment colours + contact))), each a dependent projection: at a few hundred
+worlds the GPU is latency bound, not throughput bound.
 """
 
 from __future__ import annotations
@@ -31,6 +36,105 @@ wp.set_module_options({"enable_backward": False})
 def block_sync():
     """Barrier over the threads of one block (``__syncthreads()`` on CUDA, fiber barrier on CPU)."""
     ...
+
+
+SHARED_NODE_CAPACITY = 2048  # nodes whose positions fit the static shared buffer (24 kB per block)
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+__shared__ float tissue_mppi_shared_x[2048 * 3];
+#else
+static float tissue_mppi_shared_x[2048 * 3];  // CPU: the blocks of a launch run one after another
+#endif
+return (uint64_t)(&tissue_mppi_shared_x[0]);
+"""
+)
+def shared_positions_ptr() -> wp.uint64:
+    """Address of this block's static shared buffer of SHARED_NODE_CAPACITY vec3 (float x 3)."""
+    ...
+
+
+@wp.func
+def fused_control_step(
+    w: int,
+    lane: int,
+    nb: int,
+    # Model:
+    inv_mass: wp.array(dtype=float),
+    damping: wp.array(dtype=float),
+    gravity: wp.vec3,
+    grasp_node: wp.array(dtype=int),
+    grasp_gripper: wp.array(dtype=int),
+    grasp_offset: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=int),
+    tet_colour_offsets: wp.array(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    nodes_a: wp.array2d(dtype=int),
+    weights_a: wp.array(dtype=wp.vec4),
+    nodes_b: wp.array2d(dtype=int),
+    weights_b: wp.array(dtype=wp.vec4),
+    attach_colour_offsets: wp.array(dtype=int),
+    support_height: float,
+    support_friction: float,
+    use_support: int,
+    # Params:
+    h: float,
+    substeps: int,
+    iterations: int,
+    # Data in:
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    gripper_end: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    v: wp.array2d(dtype=wp.vec3),
+    x_prev: wp.array2d(dtype=wp.vec3),
+    lambdas: wp.array2d(dtype=wp.vec2),
+):
+    """One control step of world ``w`` by the ``nb`` threads of its block (same operation order as
+    ``step_worlds_serial``). Per-node phases (predict, contact, velocity) map node i to lane
+    i % nb in all of them, so they need no barrier among themselves; every phase that reads what
+    another lane wrote is preceded by ``block_sync()``. All threads reach every barrier (the loop
+    bounds of the barrier loops are uniform over the block)."""
+    num_nodes = x.shape[1]
+    num_tets = tets.shape[0]
+    num_grasp = grasp_node.shape[0]
+    num_tet_colours = tet_colour_offsets.shape[0] - 1
+    num_attach_colours = attach_colour_offsets.shape[0] - 1
+    inv_h2 = 1.0 / (h * h)
+    for sub in range(substeps):
+        for i in range(lane, num_nodes, nb):
+            predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
+        block_sync()  # place_grasped_node overwrites x of nodes another lane just predicted
+        blend = float(sub + 1) / float(substeps)
+        for k in range(lane, num_grasp, nb):
+            place_grasped_node(w, k, grasp_node, grasp_gripper, grasp_offset, gripper_start, gripper_end, blend, x)
+        for t in range(lane, num_tets, nb):
+            lambdas[w, t] = wp.vec2()
+        block_sync()
+        for _it in range(iterations):
+            for c in range(num_tet_colours):
+                for t in range(tet_colour_offsets[c] + lane, tet_colour_offsets[c + 1], nb):
+                    solve_tet(
+                        w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
+                    )
+                block_sync()
+            for c in range(num_attach_colours):
+                for a in range(attach_colour_offsets[c] + lane, attach_colour_offsets[c + 1], nb):
+                    solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
+                block_sync()
+            if use_support != 0:
+                for i in range(lane, num_nodes, nb):
+                    contact_node(w, i, inv_mass, support_height, support_friction, x_prev, x)
+                block_sync()
+        for i in range(lane, num_nodes, nb):
+            v[w, i] = (x[w, i] - x_prev[w, i]) / h
+        block_sync()
 
 
 @wp.kernel
@@ -70,47 +174,75 @@ def step_worlds_fused(
     x_prev: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
 ):
-    """One control step of world ``w`` by the threads of block ``w`` (same operation order as
-    ``step_worlds_serial``). Per-node phases (predict, contact, velocity) map node i to lane
-    i % B in all of them, so they need no barrier among themselves; every phase that reads what
-    another lane wrote is preceded by ``block_sync()``. All threads reach every barrier (the loop
-    bounds of the barrier loops are uniform over the block)."""
+    """Block ``w`` advances world ``w`` by one control step, positions in global memory."""
     w, lane = wp.tid()
     nb = wp.block_dim()
+    fused_control_step(
+        w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, tets,
+        tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
+        weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
+        gripper_start, gripper_end, x, v, x_prev, lambdas,
+    )  # fmt: skip
+
+
+@wp.kernel
+def step_worlds_fused_shared(
+    # Model:
+    inv_mass: wp.array(dtype=float),
+    damping: wp.array(dtype=float),
+    gravity: wp.vec3,
+    grasp_node: wp.array(dtype=int),
+    grasp_gripper: wp.array(dtype=int),
+    grasp_offset: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=int),
+    tet_colour_offsets: wp.array(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    nodes_a: wp.array2d(dtype=int),
+    weights_a: wp.array(dtype=wp.vec4),
+    nodes_b: wp.array2d(dtype=int),
+    weights_b: wp.array(dtype=wp.vec4),
+    attach_colour_offsets: wp.array(dtype=int),
+    support_height: float,
+    support_friction: float,
+    use_support: int,
+    # Params:
+    h: float,
+    substeps: int,
+    iterations: int,
+    # Data in:
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    gripper_end: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    v: wp.array2d(dtype=wp.vec3),
+    x_prev: wp.array2d(dtype=wp.vec3),
+    lambdas: wp.array2d(dtype=wp.vec2),
+):
+    """As ``step_worlds_fused``, with the world's positions in the block's shared memory during the
+    step (loaded first, stored back last). The view ``xs`` is offset so that ``xs[w, i]`` is shared
+    element ``i``: the element operations index it exactly as the global array. Needs
+    ``num_nodes <= SHARED_NODE_CAPACITY``."""
+    w, lane = wp.tid()
+    nb = wp.block_dim()
+    num_worlds = x.shape[0]
     num_nodes = x.shape[1]
-    num_tets = tets.shape[0]
-    num_grasp = grasp_node.shape[0]
-    num_tet_colours = tet_colour_offsets.shape[0] - 1
-    num_attach_colours = attach_colour_offsets.shape[0] - 1
-    inv_h2 = 1.0 / (h * h)
-    for sub in range(substeps):
-        for i in range(lane, num_nodes, nb):
-            predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
-        block_sync()  # place_grasped_node overwrites x of nodes another lane just predicted
-        blend = float(sub + 1) / float(substeps)
-        for k in range(lane, num_grasp, nb):
-            place_grasped_node(w, k, grasp_node, grasp_gripper, grasp_offset, gripper_start, gripper_end, blend, x)
-        for t in range(lane, num_tets, nb):
-            lambdas[w, t] = wp.vec2()
-        block_sync()
-        for _it in range(iterations):
-            for c in range(num_tet_colours):
-                for t in range(tet_colour_offsets[c] + lane, tet_colour_offsets[c + 1], nb):
-                    solve_tet(
-                        w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
-                    )
-                block_sync()
-            for c in range(num_attach_colours):
-                for a in range(attach_colour_offsets[c] + lane, attach_colour_offsets[c + 1], nb):
-                    solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
-                block_sync()
-            if use_support != 0:
-                for i in range(lane, num_nodes, nb):
-                    contact_node(w, i, inv_mass, support_height, support_friction, x_prev, x)
-                block_sync()
-        for i in range(lane, num_nodes, nb):
-            v[w, i] = (x[w, i] - x_prev[w, i]) / h
-        block_sync()
+    base = shared_positions_ptr() - wp.uint64(w * num_nodes * 12)  # 12 bytes per vec3
+    xs = wp.array(ptr=base, shape=(num_worlds, num_nodes), dtype=wp.vec3)
+    for i in range(lane, num_nodes, nb):
+        xs[w, i] = x[w, i]
+    block_sync()
+    fused_control_step(
+        w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, tets,
+        tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
+        weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
+        gripper_start, gripper_end, xs, v, x_prev, lambdas,
+    )  # fmt: skip
+    for i in range(lane, num_nodes, nb):
+        x[w, i] = xs[w, i]
 
 
 def default_block_dim(model, device: str) -> int:
@@ -126,9 +258,13 @@ def default_block_dim(model, device: str) -> int:
 class FusedStepper:
     """Device-side colour offsets and launch settings for one model (built once per solver)."""
 
-    def __init__(self, model, block_dim: int | None = None) -> None:
+    def __init__(self, model, block_dim: int | None = None, shared: bool | None = None) -> None:
         self.model = model
         self.block_dim = int(block_dim) if block_dim else default_block_dim(model, model.device)
+        fits = model.num_nodes <= SHARED_NODE_CAPACITY
+        if shared and not fits:
+            raise ValueError(f"fused_shared needs num_nodes <= {SHARED_NODE_CAPACITY}, the model has {model.num_nodes}")
+        self.shared = bool(shared) and fits
         self.tet_offsets = wp.array(np.asarray(model.tet_colour_offsets, np.int32), dtype=int, device=model.device)
         self.attach_offsets = wp.array(
             np.asarray(model.attach_colour_offsets, np.int32), dtype=int, device=model.device
@@ -139,7 +275,7 @@ class FusedStepper:
         m = self.model
         use_support = int(np.isfinite(m.support_height))
         wp.launch_tiled(
-            step_worlds_fused, dim=[num_worlds], block_dim=self.block_dim,
+            step_worlds_fused_shared if self.shared else step_worlds_fused, dim=[num_worlds], block_dim=self.block_dim,
             inputs=[m.node_inv_mass, m.damping, solver._gravity, m.grasp_node, m.grasp_gripper, m.grasp_offset,
                     m.tets, self.tet_offsets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
                     m.poisson_ratio, m.attach_nodes_a, m.attach_weights_a, m.attach_nodes_b, m.attach_weights_b,
@@ -150,9 +286,12 @@ class FusedStepper:
 
 
 def step_fused(solver, num_worlds: int, h: float, s, grip_end, x, v) -> None:
-    """The ``schedule="fused"`` body of ``XPBDSolver.step`` (called from sim/solver.py)."""
-    stepper = getattr(solver, "_fused", None)
-    if stepper is None or stepper.model is not solver.model:
-        stepper = FusedStepper(solver.model, getattr(solver, "fused_block_dim", None))
-        solver._fused = stepper
-    stepper.launch(solver, num_worlds, h, s, grip_end, x, v)
+    """The ``schedule="fused"`` body of ``XPBDSolver.step`` (called from sim/solver.py).
+
+    Optional solver attributes: ``fused_block_dim`` (threads per world; default from the colours)
+    and ``fused_shared`` (positions in shared memory; default False)."""
+    key = (id(solver.model), getattr(solver, "fused_block_dim", None), bool(getattr(solver, "fused_shared", False)))
+    if getattr(solver, "_fused_key", None) != key:
+        solver._fused = FusedStepper(solver.model, key[1], key[2])
+        solver._fused_key = key
+    solver._fused.launch(solver, num_worlds, h, s, grip_end, x, v)

@@ -6,6 +6,7 @@
   lane until it reaches a barrier: a missing barrier reorders projections and changes the result,
   so this test can fail.
 * The fused kernel compiles for sm_90 (Hopper) with Warp's NVRTC, no GPU needed.
+* Both fused variants: positions in global memory, or in the block's shared memory.
 * On CUDA only: fused == parallel, and a captured CUDA graph replays the step exactly.
 """
 
@@ -30,10 +31,12 @@ def cpu_blocks():
     wp.config.enable_cpu_blocks = old
 
 
-def _run(model, schedule: str, device: str, block_dim: int | None = None, steps: int = 3, worlds: int = 3):
+def _run(model, schedule: str, device: str, block_dim: int | None = None, shared: bool = False, steps: int = 3,
+         worlds: int = 3):  # fmt: skip
     """Positions (W, N, 3) after ``steps`` control steps with the grippers moving differently per world."""
     solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule)
     solver.fused_block_dim = block_dim
+    solver.fused_shared = shared
     state, ctl = make_state(model, worlds), make_control(model, worlds)
     g0 = ctl.gripper_targets.numpy()
     push = np.array([0.004, -0.002, 0.001], np.float32)
@@ -44,11 +47,12 @@ def _run(model, schedule: str, device: str, block_dim: int | None = None, steps:
 
 
 @pytest.mark.parametrize("scene", ["patch", "liver"])
-def test_fused_matches_serial_on_cpu_fibers(scene, cpu_blocks):
+@pytest.mark.parametrize("shared", [False, True], ids=["global", "shared"])
+def test_fused_matches_serial_on_cpu_fibers(scene, shared, cpu_blocks):
     # per-world material (P == W) exercises the w % P indexing of the fused kernel too
     model = make_scene(scene).build("cpu").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
     x_ref, v_ref = _run(model, "serial", "cpu")
-    x, v = _run(model, "fused", "cpu", block_dim=8)
+    x, v = _run(model, "fused", "cpu", block_dim=8, shared=shared)
     assert np.all(np.isfinite(x))
     moved = np.abs(x_ref - model.rest_positions_np).max()
     assert moved > 1e-3  # the grippers really deformed the tissue
@@ -78,21 +82,32 @@ def test_fused_kernel_compiles_for_hopper(tmp_path):
     assert paths and all(p.exists() and p.stat().st_size > 0 for p in paths)
 
 
+def test_fused_shared_refuses_a_mesh_too_large_for_shared_memory():
+    from sim.solver_gpu import SHARED_NODE_CAPACITY, FusedStepper
+
+    model = make_scene("patch").build("cpu")
+    model.num_nodes = SHARED_NODE_CAPACITY + 1  # a copy would do; only the count is checked
+    with pytest.raises(ValueError, match="num_nodes"):
+        FusedStepper(model, shared=True)
+
+
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 @pytest.mark.parametrize("scene", ["patch", "liver"])
-def test_fused_matches_parallel_on_cuda(scene):
-    model = make_scene(scene).build("cuda")
+@pytest.mark.parametrize("shared", [False, True], ids=["global", "shared"])
+def test_fused_matches_parallel_on_cuda(scene, shared):
+    model = make_scene(scene).build("cuda").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
     x_ref, _ = _run(model, "parallel", "cuda")
-    x, _ = _run(model, "fused", "cuda")
+    x, _ = _run(model, "fused", "cuda", shared=shared)
     moved = np.abs(x_ref - model.rest_positions_np).max()
     np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-5 * max(moved, 1.0))
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-@pytest.mark.parametrize("schedule", ["parallel", "fused"])
+@pytest.mark.parametrize("schedule", ["parallel", "fused", "fused_shared"])
 def test_graph_capture_replays_the_step(schedule):
     model = make_scene("liver").build("cuda")
-    solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule)
+    solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule.replace("_shared", ""))
+    solver.fused_shared = schedule.endswith("_shared")
     W = 4
     ctl = make_control(model, W)
     ctl.gripper_targets.assign(ctl.gripper_targets.numpy() + np.float32(0.003))
