@@ -30,6 +30,7 @@ MESH_SUFFIXES = TET_SUFFIXES + SURFACE_SUFFIXES
 _MESHIO_FORMATS = {".msh": ("gmsh", "ansys"), ".vtk": ("vtk",), ".vtu": ("vtu",)}  # tried in order
 MAX_EXTENT_M = 2.0  # m: larger is not tissue (units probably mm)
 MIN_EXTENT_M = 1e-3  # m
+SNAP_MIN_VOLUME_RATIO = 0.3  # snapped tets keep >= 30% of their grid volume (volume error ~3% on a sphere)
 DEFAULT_TARGET_TETS = 1500  # tets of a tetrahedralised surface when no cell size is given (drives CPU cost)
 
 
@@ -125,7 +126,7 @@ def tetrahedralise_surface(
 
     A Kuhn grid (6 tets per cube) keeps the cells whose centre is inside (winding number > 1/2);
     with ``snap`` its boundary nodes are then moved onto the surface (closest point) as far as no tet
-    loses more than 3/4 of its volume, so the tet volume and outline match the surface's.
+    keeps less than 30% of its grid volume, so the tet volume and outline match the surface's.
 
     Args:
         vertices: (V, 3) m. faces: (F, 3) int.
@@ -176,7 +177,8 @@ def tetrahedralise_surface(
         raise MeshError(f"{name} is too thin for a tet grid of {h * 1e3:.3g} mm cells; give a smaller cell_size")
     if snap:
         tri = np.asarray(surf.triangles)
-        nodes = snap_boundary(nodes, tets, lambda p: closest_points_on_triangles(p, tri))
+        nodes = snap_boundary(nodes, tets, lambda p, _: closest_points_on_triangles(p, tri),
+                              min_volume_ratio=SNAP_MIN_VOLUME_RATIO)  # fmt: skip
     validate_tet_mesh(nodes, tets, max_extent_m=MAX_EXTENT_M)
     return TetMesh(nodes, tets, np.asarray(surf.vertices, float), np.asarray(surf.faces))
 

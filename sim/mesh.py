@@ -256,32 +256,37 @@ def snap_boundary(
     tets: np.ndarray,
     target,
     *,
-    min_volume_ratio: float = 0.1,
+    min_volume_ratio: float = 0.5,
     rounds: int = 40,
 ) -> np.ndarray:
-    """Move the boundary nodes of a (voxel-like) tet mesh onto a surface without inverting any tet.
+    """Move the boundary nodes of a (voxel-like) tet mesh onto a surface without squashing any tet.
 
-    ``target(points (B, 3)) -> (B, 3)`` gives where each boundary node should go (e.g. the closest
-    point of the surface). Each node moves the fraction ``alpha`` of the way, starting at 1; nodes of
-    tets whose volume would fall below ``min_volume_ratio`` of their grid volume, the one that moved
-    farthest gets alpha halved, for
-    ``rounds`` rounds, then they stay where they are. Returns the new nodes (N, 3).
+    ``target(points (B, 3), index (B,)) -> (B, 3)`` gives where the boundary nodes ``index``, now
+    at ``points``, should go (e.g. the closest points of the surface). Every boundary node moves the
+    fraction ``alpha`` of the way to its target, starting at 1; in each tet whose volume would fall
+    below ``min_volume_ratio`` of its grid volume, the node that moved farthest gets its alpha halved,
+    for ``rounds`` rounds, and then stays where it is. Returns the new nodes (N, 3).
+
+    The floor trades fit for element quality: squashed boundary tets converge slowly in XPBD and
+    show spurious strain (on the liver under gravity, max strain 0.05 unsnapped, 0.06 at a floor of
+    0.6, 0.08 at 0.4, 0.13 at 0.25).
     """
     b = surface_nodes(tets)
-    goal = np.asarray(target(nodes[b]), float)
-    rest_vol = signed_volumes(nodes, tets)
+    x = np.asarray(nodes, float)
+    goal = np.asarray(target(x[b], b), float)
+    floor = min_volume_ratio * signed_volumes(x, tets)
     alpha = np.ones(len(b))
-    for r in itertools.count():  # ends: once every culprit's alpha is 0 the mesh is the grid again
-        out = nodes.copy()
-        out[b] += alpha[:, None] * (goal - nodes[b])
-        bad_tets = signed_volumes(out, tets) < min_volume_ratio * rest_vol
+    for r in itertools.count():  # ends: once every culprit's alpha is 0 the mesh is the input again
+        out = x.copy()
+        out[b] += alpha[:, None] * (goal - x[b])
+        bad_tets = signed_volumes(out, tets) < floor
         if not np.any(bad_tets):
             return out
         # in each bad tet, the boundary node that moved farthest gives way (halved, at last stays put)
-        moved = np.zeros(len(nodes))
-        moved[b] = alpha * np.linalg.norm(goal - nodes[b], axis=1)
-        culprit_nodes = np.unique(tets[bad_tets][np.arange(bad_tets.sum()), np.argmax(moved[tets[bad_tets]], axis=1)])
-        culprits = np.isin(b, culprit_nodes)
+        moved = np.zeros(len(x))
+        moved[b] = alpha * np.linalg.norm(goal - x[b], axis=1)
+        worst = np.argmax(moved[tets[bad_tets]], axis=1)
+        culprits = np.isin(b, np.unique(tets[bad_tets][np.arange(len(worst)), worst]))
         alpha[culprits] = 0.5 * alpha[culprits] if r < rounds else 0.0
     raise AssertionError("unreachable")
 
