@@ -8,6 +8,7 @@ server's shared GUI, so every tab sees and drives the same session.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 import viser
@@ -40,8 +41,9 @@ class Panel:
         gui = server.gui
         gui.configure_theme(control_width="large")
         gui.add_markdown(f"**Device:** `{session.device}`")
-        self.scene = gui.add_dropdown("Scene", options=scene_options, initial_value=session.scene.name
-                                      if session.scene.name in scene_options else scene_options[0])  # fmt: skip
+        current = [o for o in scene_options if Path(o).stem == session.scene.name]
+        self.scene = gui.add_dropdown("Scene", options=scene_options,
+                                      initial_value=current[0] if current else scene_options[0])  # fmt: skip
         self.click_mode = gui.add_dropdown("Click mode", options=CLICK_MODES, initial_value=CLICK_MODES[0])
         self.start = gui.add_button("Start autonomy", color="green")
         self.pause = gui.add_button("Pause")
@@ -115,7 +117,7 @@ class Panel:
 
         @self.scene.on_update
         def _(event) -> None:
-            if self.scene.value == session.scene.name:
+            if Path(self.scene.value).stem == session.scene.name:
                 return
             try:
                 session.set_scene(self.scene.value)

@@ -175,7 +175,7 @@ def make_app(scene: str = "liver", *, device: str | None = None, host: str = "12
         from app.scenario_adapter import load_for_app
 
         scene, settings, initial_targets, dev = load_for_app(scenario, settings, device)
-    if scene not in SCENES and not Path(scene).suffix:
+    if isinstance(scene, str) and scene not in SCENES and not Path(scene).suffix:
         raise SystemExit(f"error: --scene {scene!r} is not one of {SCENES} nor a mesh path (.obj/.stl/.ply/.msh/.vtk)")
     try:
         session = Session(scene, device=dev, settings=settings, controller_factory=factory,
@@ -187,7 +187,8 @@ def make_app(scene: str = "liver", *, device: str | None = None, host: str = "12
     while not _port_free(host, port) and port < 65535:
         port += 1
     server = viser.ViserServer(host=host, port=port, verbose=False, label="tissue-mppi")
-    options = SCENES if scene in SCENES else (*SCENES, scene)
+    options = SCENES if session.scene.name in SCENES else (*SCENES, str(scene if isinstance(scene, str) else
+                                                                          session.scene.name))  # fmt: skip
     app = App(server, session, scene_options=options, record_path=record)
     if record is not None:
         app._record(True)

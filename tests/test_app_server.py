@@ -1,0 +1,73 @@
+"""The app's server side without a browser: scene graph built, clicks ray-cast, heatmap, recording."""
+
+import types
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def app():
+    from app.serve import make_app
+
+    a = make_app("patch", device="cpu", port=8150, realtime=False)
+    a.session.step_once()
+    a.frame()
+    yield a
+    a.server.stop()
+
+
+def _click(app, origin, direction):
+    app._on_click(types.SimpleNamespace(ray_origin=tuple(origin), ray_direction=tuple(direction), client=None))
+
+
+def test_scene_graph_built(app):
+    h = app.view._handles
+    assert {"tissue", "clamps", "support", "gripper0", "links"} <= set(h)
+    np.testing.assert_allclose(h["tissue"].vertices, app.session.snapshot.surface, atol=1e-6)
+    assert app.server.get_port() >= 8150
+
+
+def test_click_on_tissue_picks_a_target_and_on_nothing_does_nothing(app):
+    s = app.session
+    s.clear_targets()
+    snap = s.step_once()
+    v = int(np.argmin(np.linalg.norm(snap.surface - [0.02, 0.01, 0.01], axis=1)))
+    camera = np.array([0.0, -0.1, 0.1])
+    _click(app, camera + [10.0, 0, 0], [0.0, 0.0, -1.0])  # empty space
+    assert s.targets == []
+    _click(app, camera, snap.surface[v] - camera)
+    assert [t.vertex for t in s.targets] == [v]
+    snap = s.step_once()
+    app.frame()
+    assert len(app.view._target_nodes) == 1
+    np.testing.assert_allclose(app.view._target_nodes[0][1].position, snap.goals[0], atol=1e-6)
+    app.panel.click_mode.value = "camera only"
+    _click(app, camera, snap.surface[v + 1] - camera)
+    assert len(s.targets) == 1
+    app.panel.click_mode.value = "pick target"
+
+
+def test_heatmap_and_plots_and_recording(app, tmp_path):
+    s = app.session
+    app.view.heatmap = True
+    s.step_once()
+    app.frame()
+    assert "heat" in app.view._handles and not app.view._handles["tissue"].visible
+    app.view.heatmap = False
+    s.step_once()
+    app.frame()
+    assert "heat" not in app.view._handles and app.view._handles["tissue"].visible
+    app.record_path = tmp_path / "rec.viser"
+    app._record(True)
+    for _ in range(3):
+        s.step_once()
+        app.frame()
+    app._record(False)
+    from app.demo import decode_recording
+
+    meta = decode_recording(app.record_path.read_bytes())
+    assert meta["durationSeconds"] > 0 and any(m.get("name") == "/tissue" for _, m in meta["messages"])
+    app._last_panel = 0.0
+    app.frame()
+    assert app.panel.err_plot is not None and "iteration" in app.panel.status.content
