@@ -15,7 +15,7 @@ def bench_cmd(
     device: str = "cpu",
     scenes: tuple[str, ...] = SCENES,
     rollouts: tuple[int, ...] = (),
-    schedules: tuple[Literal["serial", "parallel", "fused"], ...] = (),
+    schedules: tuple[str, ...] = (),
     modes: tuple[Literal["mppi", "sim"], ...] = ("mppi", "sim"),
     reps: int = 0,
     out: Path | None = None,
@@ -29,7 +29,8 @@ def bench_cmd(
         device: cpu or cuda (cuda:0, ...).
         scenes: scenes to time (patch, liver, triangulation).
         rollouts: values of M (default 1 300 500 700 1000 4096 on CUDA, 8 32 on CPU).
-        schedules: solver schedules (default parallel and fused on CUDA, serial on CPU).
+        schedules: solver schedules: serial, parallel, fused, fused_shared; a fused one may end in ':B'
+            (B threads per world). Default parallel, fused and fused_shared on CUDA, serial on CPU.
         modes: mppi (whole iterations) and/or sim (the predictor alone).
         reps: timed iterations per row (default 30 on CUDA, 3 on CPU).
         out: folder for bench_mppi.json and bench_mppi.md.
@@ -54,6 +55,11 @@ def bench_cmd(
     mod = importlib.util.module_from_spec(spec)
     sys.modules["bench_mppi"] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
+    for label in schedules:
+        try:
+            mod.parse_schedule(label)
+        except ValueError as e:
+            raise SystemExit(f"error: --schedules: {e}") from None
     rows = mod.run(scenes, rollouts or None, device, schedules or None, modes, reps or None, out)
     print()
     print(mod.describe(rows, mod.accuracy_settings()))

@@ -53,6 +53,7 @@ BYTES_PER_TET_PROJECTION = 196
 # datasheet FP32 (non-tensor) rates, TFLOP/s, and memory bandwidths, TB/s: leads only (measured below)
 DATASHEET = {"H200": (66.9, 4.8), "H100 PCIe": (51.2, 2.0), "H100": (66.9, 3.35)}
 
+SCHEDULES = ("serial", "parallel", "fused", "fused_shared")
 DEFAULT_ROLLOUTS_CUDA = (1, 300, 500, 700, 1000, 4096)
 DEFAULT_ROLLOUTS_CPU = (8, 32)
 
@@ -187,6 +188,20 @@ def bench_task(scene, model):
     return Task.from_points(scene, model, p[None], (p + np.array([0.0, 0.01, 0.0]))[None])
 
 
+def parse_schedule(label: str) -> tuple[str, bool, int | None]:
+    """'parallel' | 'serial' | 'fused' | 'fused_shared', optionally ':B' (threads per world) ->
+    (solver schedule, shared positions, block dim)."""
+    name, _, bd = label.partition(":")
+    if name not in SCHEDULES or (bd and not (bd.isdigit() and name.startswith("fused") and 1 <= int(bd) <= 1024)):
+        raise ValueError(f"schedule {label!r}: allowed {SCHEDULES}, fused ones optionally with ':B', 1 <= B <= 1024")
+    return name.replace("_shared", ""), name.endswith("_shared"), int(bd) if bd else None
+
+
+def configure(solver, label: str) -> None:
+    """Set a solver's schedule from a bench label (read by XPBDSolver.step at every call)."""
+    solver.schedule, solver.fused_shared, solver.fused_block_dim = parse_schedule(label)
+
+
 def _times(fn, reps: int) -> list[float]:
     out = []
     for _ in range(reps):
@@ -215,7 +230,7 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
                          iterations=settings["iterations"], dt=settings["dt"], use_cuda_graph=graph)  # fmt: skip
     probe = scene.build(device="cpu")
     mppi = MPPI(scene, bench_task(scene, probe), cfg, device=device)
-    mppi.solver.schedule = schedule  # read by XPBDSolver.step at every call
+    configure(mppi.solver, schedule)
     plant = make_state(mppi.model, 1)
     t_first = _times(lambda: mppi.command(plant), 1)[0]
     t_second = _times(lambda: mppi.command(plant), 1)[0]  # on CUDA: capture + first replay
@@ -233,7 +248,8 @@ def bench_sim_case(scene_name: str, M: int, device: str, schedule: str, reps: in
     from sim.types import make_control, make_state
 
     model = make_scene(scene_name).build(device=device)
-    solver = XPBDSolver(model, substeps=settings["substeps"], iterations=settings["iterations"], schedule=schedule)
+    solver = XPBDSolver(model, substeps=settings["substeps"], iterations=settings["iterations"])
+    configure(solver, schedule)
     plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)
     H, dt = settings["horizon"], settings["dt"]
 
@@ -287,11 +303,16 @@ def _row(scene, mode, device, schedule, graph, model, M, settings, t_first, capt
     )  # fmt: skip
 
 
+def blank_row(**kw) -> Row:
+    """A row with every number unknown (nan / 0) except the fields given."""
+    empty = {"str": "?", "bool": False, "int": 0, "float": float("nan")}
+    return Row(**{f.name: kw.get(f.name, empty[str(f.type)]) for f in dataclasses.fields(Row)})
+
+
 def _failed(scene, mode, device, schedule, M, settings, err: BaseException) -> Row:
-    nan = float("nan")
-    return Row(scene, mode, card_name(device), schedule, False, M, settings["horizon"], settings["substeps"],
-               settings["iterations"], 0, 0, 0, nan, nan, nan, nan, nan, 0, nan, nan, nan, nan, nan,
-               error=f"{type(err).__name__}: {err}"[:300])  # fmt: skip
+    return blank_row(scene=scene, mode=mode, device=card_name(device), schedule=schedule, rollouts=M,
+                     horizon=settings["horizon"], substeps=settings["substeps"], iterations=settings["iterations"],
+                     error=f"{type(err).__name__}: {err}"[:300])  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -300,7 +321,9 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
     """Benchmark every (scene, mode, schedule, M); failures become rows with ``error`` set, not crashes."""
     is_cuda = wp.get_device(device).is_cuda
     rollouts = tuple(rollouts or (DEFAULT_ROLLOUTS_CUDA if is_cuda else DEFAULT_ROLLOUTS_CPU))
-    schedules = tuple(schedules or (("parallel", "fused") if is_cuda else ("serial",)))
+    schedules = tuple(schedules or (("parallel", "fused", "fused_shared") if is_cuda else ("serial",)))
+    for label in schedules:
+        parse_schedule(label)  # refuse a bad label before any work
     reps = int(reps or (30 if is_cuda else 3))
     settings = accuracy_settings()
     have_mppi = True
@@ -374,9 +397,25 @@ def write(rows: list[Row], out: Path, settings: dict) -> None:
     (out / "bench_mppi.md").write_text(describe(rows, settings) + "\n\n" + table(rows) + "\n")
 
 
-def describe(rows: list[Row], settings: dict) -> str:
+def merge(paths: list[Path]) -> tuple[list[Row], dict]:
+    """Rows and the first file's metadata from several bench_mppi.json files (e.g. one process per
+    schedule, so that a device fault in one cannot take the others down)."""
+    rows, meta = [], {}
+    for p in paths:
+        p = Path(p)
+        p = p / "bench_mppi.json" if p.is_dir() else p
+        if not p.exists():
+            rows.append(blank_row(schedule=p.parent.name, error=f"no results: {p} missing (crashed or timed out)"))
+            continue
+        d = json.loads(p.read_text())
+        meta = meta or d["meta"]
+        rows += [Row(**r) for r in d["rows"]]
+    return rows, meta
+
+
+def describe(rows: list[Row], settings: dict, limits: dict | None = None) -> str:
     dev = rows[0].device if rows else "?"
-    lim = _LIMITS
+    lim = limits or _LIMITS
     return (f"MPPI iteration benchmark on {dev} (warp {wp.__version__}); solver settings from {settings['source']}: "
             f"horizon {settings['horizon']}, substeps {settings['substeps']}, iterations {settings['iterations']}, "
             f"dt {settings['dt']} s. FP32 limit {lim.get('fp32_tflops', float('nan')):.1f} TFLOP/s, copy bandwidth "
@@ -390,11 +429,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--scenes", nargs="+", default=["patch", "liver"])
     p.add_argument("--rollouts", nargs="+", type=int, default=None)
-    p.add_argument("--schedules", nargs="+", default=None, choices=["serial", "parallel", "fused"])
+    p.add_argument("--schedules", nargs="+", default=None,
+                   help=f"solver schedules {SCHEDULES}; fused ones may end in ':B' (threads per world)")  # fmt: skip
     p.add_argument("--modes", nargs="+", default=["mppi", "sim"], choices=["mppi", "sim"])
     p.add_argument("--reps", type=int, default=None)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--merge", nargs="+", type=Path, default=None,
+                   help="merge the bench_mppi.json files of earlier runs into --out and print them; nothing is run")
     a = p.parse_args(argv)
+    if a.merge:
+        rows, meta = merge(a.merge)
+        if a.out is not None:
+            _LIMITS.update(meta.get("limits", {}))
+            write(rows, a.out, meta.get("settings", accuracy_settings()))
+        print(describe(rows, meta.get("settings", accuracy_settings()), meta.get("limits")))
+        print(table(rows))
+        return 1 if any(r.error for r in rows) else 0
+    for label in a.schedules or ():
+        try:
+            parse_schedule(label)
+        except ValueError as e:
+            p.error(str(e))
     rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out)
     print()
     print(describe(rows, accuracy_settings()))

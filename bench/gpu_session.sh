@@ -10,17 +10,18 @@
 # Steps (each under a timeout cut from one overall budget, so the call ends inside 9 minutes; a
 # failing step is reported and the next one still runs):
 #   0. wheels from .whl into /tmp/site (trimesh, meshio, tyro + its needs), environment report
-#   1. pytest tests/test_gpu_path.py on CUDA (fused == parallel, graph replay) + the sim tests
-#   2. bench/bench_mppi.py --device cuda (patch + liver; M = 1 300 500 700 1000 4096; parallel + fused)
-#   3. bench/bench_sim.py --device cuda --schedule parallel,fused
-#   4. tissue-mppi experiment --device cuda (patch + liver), through app.cmd_experiment directly
+#   1. pytest tests/test_gpu_path.py on CUDA (fused == parallel, graph replay, both fused variants)
+#   2. bench/bench_mppi.py --device cuda (patch + liver; M = 1 300 500 700 1000 4096; schedules parallel,
+#      fused, fused_shared, fused:64, one process each, merged)
+#   3. tissue-mppi experiment --device cuda (patch + liver), through app.cmd_experiment directly
 #      (app.cli would import the web app and viser, which the GPU machine lacks)
+#   4. bench/bench_sim.py --device cuda --schedule parallel,fused
 # Results under $OUT (at most 8 files come back): session.log, summary.md, bench_mppi.json,
 # bench_mppi.md, bench_sim.txt, pytest.txt, experiment.tar.gz. The summary table is printed last.
 set -u
 DEVICE=${GPU_SESSION_DEVICE:-cuda}
 TINY=${GPU_SESSION_TINY:-0}
-BUDGET_S=${GPU_SESSION_BUDGET_S:-530}
+BUDGET_S=${GPU_SESSION_BUDGET_S:-500}  # s; the kit install before it takes ~30 s of the 540
 EXPERIMENT_REPEATS=${GPU_SESSION_REPEATS:-3}
 OUT=${OUT:-/tmp/gpu_session_out}
 mkdir -p "$OUT"
@@ -31,9 +32,10 @@ export TISSUE_MPPI_KERNEL_CACHE=${TISSUE_MPPI_KERNEL_CACHE:-/tmp/tissue-mppi-ker
 exec > >(tee -a "$OUT/session.log") 2>&1
 
 left() { echo $((BUDGET_S - ($(date +%s) - START))); }
-step() {  # step NAME SHARE_OF_REMAINING_PERCENT CMD...: run CMD with a timeout, log its status
-  local name=$1 share=$2; shift 2
-  local budget=$(( $(left) * share / 100 ))
+pct() { echo $(( $(left) * $1 / 100 )); }  # seconds: this percentage of the time left
+step() {  # step NAME SECONDS CMD...: run CMD with a timeout of SECONDS (at most the time left), log its status
+  local name=$1 budget=$2; shift 2
+  (( budget > $(left) )) && budget=$(left)
   if (( budget < 10 )); then echo "=== $name: SKIPPED (no time left)"; echo "$name skipped" >> "$WORK/status"; return; fi
   echo "=== $name (timeout ${budget}s) $(date -u +%T)"
   local t0=$(date +%s)
@@ -57,7 +59,13 @@ else
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$WORK/site" .whl/*.whl \
       && echo "wheels install: ok ($(ls .whl | wc -l) wheels)" || echo "wheel install FAILED"
   fi
-  export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+  # and hide what the GPU machine lacks, so that an import of it fails here as it would there
+  for mod in viser skfem playwright; do
+    mkdir -p "$WORK/hide/$mod"
+    echo "raise ModuleNotFoundError(\"No module named '$mod' (hidden by the dry run)\", name='$mod')" \
+      > "$WORK/hide/$mod/__init__.py"
+  done
+  export PYTHONPATH=$WORK/hide:$PWD${PYTHONPATH:+:$PYTHONPATH}
 fi
 python3 - <<'EOF'
 import importlib
@@ -74,28 +82,36 @@ for name in ("numpy", "scipy", "trimesh", "meshio", "tyro", "rich", "matplotlib"
 EOF
 
 if [[ $TINY == 1 ]]; then
-  MPPI_ARGS=(--rollouts 2 --reps 1 --schedules serial fused)
+  MPPI_SCHEDULES=(serial fused fused_shared)
+  MPPI_ARGS=(--rollouts 2 --reps 1)
   SIM_ARGS=(--worlds 2 --min-time 0.05 --min-reps 1 --max-reps 2 --schedule serial,fused)
   PYTEST_FILES=(tests/test_gpu_path.py)
   EXPERIMENT_REPEATS=1
 else
+  MPPI_SCHEDULES=(parallel fused fused_shared fused:64)
   MPPI_ARGS=(--rollouts 1 300 500 700 1000 4096 --reps 30)
   SIM_ARGS=(--worlds 1,300,700,4096 --min-time 0.3 --schedule parallel,fused)
   PYTEST_FILES=(tests/test_gpu_path.py)
 fi
 
 # ---- 1. correctness on the device --------------------------------------------------------------
-step pytest 15 python3 -m pytest -q -p no:cacheprovider "${PYTEST_FILES[@]}" -rs 2>&1 | tee "$OUT/pytest.txt"
+step pytest "$(pct 15)" python3 -m pytest -q -p no:cacheprovider "${PYTEST_FILES[@]}" -rs 2>&1 | tee "$OUT/pytest.txt"
 
-# ---- 2. the MPPI benchmark (the issue's table) --------------------------------------------------
-step bench_mppi 55 python3 bench/bench_mppi.py --device "$DEVICE" --scenes patch liver "${MPPI_ARGS[@]}" --out "$WORK/mppi"
+# ---- 2. the MPPI benchmark (the issue's table): one process per schedule, so that a device fault
+#         in one cannot take the others down; merged afterwards ---------------------------------
+n=${#MPPI_SCHEDULES[@]}
+each=$(( $(pct 55) / n ))
+dirs=()
+for i in "${!MPPI_SCHEDULES[@]}"; do
+  sched=${MPPI_SCHEDULES[$i]}
+  d="$WORK/mppi_${sched//:/_}"; dirs+=("$d")
+  step "bench_mppi $sched" "$each" python3 bench/bench_mppi.py --device "$DEVICE" --scenes patch liver \
+    --schedules "$sched" "${MPPI_ARGS[@]}" --out "$d"
+done
+python3 bench/bench_mppi.py --merge "${dirs[@]}" --out "$WORK/mppi" > /dev/null
 cp "$WORK"/mppi/bench_mppi.json "$WORK"/mppi/bench_mppi.md "$OUT"/ 2>/dev/null
 
-# ---- 3. the simulator benchmark (bench_sim.py, the mesh/bench engineer's) -----------------------
-step bench_sim 25 python3 bench/bench_sim.py --device "$DEVICE" --scenes patch,liver "${SIM_ARGS[@]}" 2>&1 \
-  | tee "$OUT/bench_sim.txt"
-
-# ---- 4. the experiment on CUDA (accuracy must hold) ---------------------------------------------
+# ---- 3. the experiment on CUDA (accuracy must hold) ---------------------------------------------
 mkdir -p "$WORK/experiment"
 EXP_PY='
 import sys, tyro
@@ -108,11 +124,15 @@ if python3 -c "import app.cmd_experiment" 2>/dev/null; then
   grep -q -- "--repeats" <<<"$help" && args+=(--repeats "$EXPERIMENT_REPEATS")
   grep -q -- "--out" <<<"$help" && args+=(--out "$WORK/experiment")
   grep -q -- "--scenes" <<<"$help" && args+=(--scenes patch liver)
-  step experiment 95 python3 -c "$EXP_PY" "${args[@]}" 2>&1 | tee "$WORK/experiment/experiment.log"
+  step experiment "$(pct 75)" python3 -c "$EXP_PY" "${args[@]}" 2>&1 | tee "$WORK/experiment/experiment.log"
 else
   echo "=== experiment: SKIPPED (app.cmd_experiment does not exist yet)"; echo "experiment missing" >> "$WORK/status"
 fi
 (cd "$WORK" && tar czf "$OUT/experiment.tar.gz" experiment) 2>/dev/null
+
+# ---- 4. the simulator benchmark (bench_sim.py, the mesh/bench engineer's) -----------------------
+step bench_sim "$(pct 95)" python3 bench/bench_sim.py --device "$DEVICE" --scenes patch,liver "${SIM_ARGS[@]}" 2>&1 \
+  | tee "$OUT/bench_sim.txt"
 
 # ---- summary, printed last ----------------------------------------------------------------------
 python3 - "$WORK" "$OUT" <<'EOF' | tee "$OUT/summary.md"
