@@ -119,7 +119,7 @@ def measure_ceilings(device: str) -> dict:
         return {}
     props = wp.get_device(device)
     threads = props.sm_count * 2048 * 4
-    n = 2048
+    n = 8192
     seed = wp.full(1, 1.0, dtype=float, device=device)
     out = wp.empty(threads, dtype=float, device=device)
     wp.launch(_fma_chains, dim=threads, inputs=[n, 0.9999, 1.0e-4, seed, out], device=device)
