@@ -21,7 +21,8 @@ import meshio
 import numpy as np
 import trimesh
 
-from sim.mesh import boundary_faces, closest_points_on_triangles, grid_tet_mesh, signed_volumes, snap_boundary
+# sim.mesh is imported inside the functions: sim.scenes imports this module for its constants, and
+# importing sim from here at module level would be circular.
 
 ASSET_DIR = Path(__file__).resolve().parent
 
@@ -130,6 +131,8 @@ def liver_tet_mesh(surface: trimesh.Trimesh | None = None) -> tuple[np.ndarray, 
     )
     lower = np.array([-counts[0] * LIVER_CELL / 2, -counts[1] * LIVER_CELL / 2, 0.0])
     upper = lower + np.array(counts) * LIVER_CELL
+    from sim.mesh import boundary_faces, closest_points_on_triangles, grid_tet_mesh, snap_boundary
+
     nodes, tets = grid_tet_mesh(counts, lower, upper, keep_cell=liver_inside)
     surface = liver_surface() if surface is None else surface
     tri = np.asarray(surface.triangles)
@@ -155,11 +158,15 @@ def liver_tet_mesh(surface: trimesh.Trimesh | None = None) -> tuple[np.ndarray, 
 
 def bed_tet_mesh() -> tuple[np.ndarray, np.ndarray]:
     """The fascia layer under the liver: a thin slab z in [0, BED_THICKNESS]."""
+    from sim.mesh import grid_tet_mesh
+
     ex, ey = BED_HALF_EXTENT
     return grid_tet_mesh(BED_CELLS, [-ex, -ey, 0.0], [ex, ey, BED_THICKNESS])
 
 
 def patch_tet_mesh() -> tuple[np.ndarray, np.ndarray]:
+    from sim.mesh import grid_tet_mesh
+
     h = PATCH_SIZE / 2
     t = PATCH_THICKNESS / 2
     return grid_tet_mesh(PATCH_CELLS, [-h, -h, -t], [h, h, t])
@@ -170,6 +177,8 @@ def write_tet_mesh(path: Path, nodes: np.ndarray, tets: np.ndarray) -> None:
 
 
 def main() -> None:
+    from sim.mesh import signed_volumes
+
     write_tet_mesh(ASSET_DIR / "patch.msh", *patch_tet_mesh())
     surf = liver_surface()
     nodes, tets = liver_tet_mesh(surf)

@@ -51,6 +51,7 @@ class Scene:
     surface_vertices: np.ndarray = field(default=None)  # (V, 3) m display surface at rest
     surface_faces: np.ndarray = field(default=None)  # (S, 3)
     anchor_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (a, 3) m, drawn as anchors
+    tissue_nodes: np.ndarray | None = None  # (n,) nodes of the manipulated body (liver, not bed); None: all
 
     def __post_init__(self) -> None:
         if self.surface_vertices is None:
@@ -102,8 +103,18 @@ class Scene:
         )  # fmt: skip
 
     def embed(self, points: np.ndarray, model: Model) -> tuple[np.ndarray, np.ndarray]:
-        """Embed material points (P, 3) m at rest in ``model``'s tets: (tet (P,), weights (P, 4))."""
-        return barycentric(np.asarray(points, float).reshape(-1, 3), model.rest_positions_np, model.tets_np)
+        """Embed material points (P, 3) m at rest in ``model``'s tets: (tet (P,), weights (P, 4)).
+
+        Only tets of the manipulated body (all of whose nodes are in ``tissue_nodes``) are used, so
+        points on the liver's back embed in the liver, not in the bed under it. ``tet`` indexes
+        ``model.tets_np`` (which is in colour order, not the mesh's order).
+        """
+        points = np.asarray(points, float).reshape(-1, 3)
+        if self.tissue_nodes is None:
+            return barycentric(points, model.rest_positions_np, model.tets_np)
+        eligible = np.where(np.all(np.isin(model.tets_np, self.tissue_nodes), axis=1))[0]
+        tet, w = barycentric(points, model.rest_positions_np, model.tets_np[eligible])
+        return eligible[tet], w
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -158,15 +169,25 @@ def _liver_parts() -> tuple[TetMesh, np.ndarray, Attachments, np.ndarray]:
         nodes_b=bed.tets[t_b] + n_liver,
         weights_b=w_b,
     )
-    mesh = TetMesh(nodes, tets, surface.vertices, surface.faces)
+    mesh = TetMesh(nodes, tets, np.asarray(surface.vertices), np.asarray(surface.faces))
     return mesh, np.arange(n_liver, len(nodes)), att, scale
+
+
+def _on_display_surface(mesh: TetMesh, points: np.ndarray) -> np.ndarray:
+    """(G, 3) m: the display-surface vertex nearest to each of ``points`` (G, 3), so that a gripper
+    is drawn touching the tissue the user sees."""
+    d = np.linalg.norm(mesh.surface_vertices[None] - np.asarray(points, float)[:, None], axis=2)
+    return mesh.surface_vertices[np.argmin(d, axis=1)]
 
 
 def liver_scene() -> Scene:
     """Liver (about 25 x 15 x 8 cm, E 5 kPa, nu 0.45, 1060 kg/m^3) on an 8 mm fascia bed on the support z = 0.
 
-    Clamped at one corner (the tip of the left lobe, +x); the bed's rim is clamped to the body wall.
-    One gripper on the right lobe's anterior edge by default.
+    Frame: bounding box centred on x = y = 0, longest axis x, back at z = 8 mm on the bed, whose
+    underside rests on the support plane z = 0 (friction 0.3). The liver's back nodes are tied to the
+    bed by soft-soft attachments (eq. 6); the bed (half as stiff) has its rim clamped to the body wall.
+    Clamped at one corner (nodes within 25 mm of the tip of the left lobe, +x). One gripper on the
+    right lobe's anterior side by default, on the display surface.
     """
     mesh, bed_nodes, att, scale = _liver_parts()
     nodes = mesh.nodes
@@ -181,7 +202,7 @@ def liver_scene() -> Scene:
         mesh=mesh,
         material=Material(youngs_modulus=5e3, poisson_ratio=0.45, density=1060.0, damping=10.0),
         fixed=np.concatenate([rim, clamp]),
-        gripper_points=np.array([[-0.06, -0.06, 0.04]]),
+        gripper_points=_on_display_surface(mesh, [[-0.06, -0.06, 0.04]]),
         grasp_radius=0.021,
         workspace=(np.array([-0.2, -0.15, 0.0]), np.array([0.2, 0.15, 0.2])),
         planar=False,
@@ -190,6 +211,7 @@ def liver_scene() -> Scene:
         tet_stiffness_scale=scale,
         attachments=att,
         anchor_points=corner[None],
+        tissue_nodes=liver_nodes,
     )
 
 
@@ -206,7 +228,7 @@ def triangulation_scene() -> Scene:
         base,
         name="triangulation",
         fixed=np.concatenate([bed_rim, [anchor]]),
-        gripper_points=np.array([[-0.07, -0.05, 0.05], [-0.07, 0.05, 0.05]]),
+        gripper_points=_on_display_surface(base.mesh, [[-0.07, -0.05, 0.05], [-0.07, 0.05, 0.05]]),
         anchor_points=nodes[[anchor]],
     )
 
