@@ -122,3 +122,42 @@ def test_graph_capture_replays_the_step(schedule):
     wp.capture_launch(cap.graph)
     wp.capture_launch(cap.graph)
     np.testing.assert_allclose(graphed.positions.numpy(), direct.positions.numpy(), rtol=0, atol=1e-6)
+
+
+def test_mppi_command_is_the_same_with_the_fused_schedule(cpu_blocks):
+    from control.mppi import MPPI, MPPIConfig
+    from control.task import Task
+
+    scene = make_scene("patch")
+    probe = scene.build("cpu")
+    p = scene.surface_vertices[np.argmin(np.linalg.norm(scene.surface_vertices - scene.gripper_points[0], axis=1))]
+    commands = {}
+    for schedule in ("serial", "fused"):
+        task = Task.from_points(scene, probe, p[None], (p + np.array([0.0, 0.01, 0.0]))[None])
+        mppi = MPPI(scene, task, MPPIConfig(rollouts=4, horizon=2, seed=3), device="cpu")
+        mppi.solver.schedule, mppi.solver.fused_block_dim = schedule, 8
+        plant = make_state(mppi.model, 1)
+        commands[schedule] = [mppi.command(plant) for _ in range(2)]
+    moved = np.abs(commands["serial"][1] - commands["serial"][0]).max()
+    np.testing.assert_allclose(commands["fused"], commands["serial"], rtol=0, atol=1e-6 + 1e-4 * moved)
+
+
+def test_bench_harness_reports_a_row(tmp_path):
+    import importlib.util
+    import json
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "bench_mppi.py"
+    spec = importlib.util.spec_from_file_location("bench_mppi_under_test", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    rows = mod.run(("patch",), (2,), "cpu", ("serial",), ("mppi", "sim"), 1, tmp_path, quiet=True)
+    assert [r.error for r in rows] == ["", ""]
+    for r in rows:
+        assert r.median_s > 0 and r.tet_projections == 2 * r.horizon * r.substeps * r.iterations * r.tets
+    saved = json.loads((tmp_path / "bench_mppi.json").read_text())
+    assert len(saved["rows"]) == 2 and (tmp_path / "bench_mppi.md").exists()
+    with pytest.raises(ValueError, match="schedule"):
+        mod.parse_schedule("fused:zero")
