@@ -11,15 +11,19 @@ capture), and the steady state. On CUDA the control step is captured once as a C
 directly (Warp's CPU backend runs a kernel on one thread).
 
 Columns: ``step ms`` wall time of one control step of all W worlds (``substeps`` substeps of
-``iterations`` sweeps each); ``substeps/s`` = W * substeps / step time (world-substeps per second);
-``tet solves/s`` = W * substeps * iterations * T / step time (one solve = one fixed-corotated tet
-projected once: its deviatoric and hydrostatic constraints); ``x real time`` = W * dt / step time.
+``iterations`` sweeps each); ``cpu ms`` the process's CPU time per step (on a CPU shared with
+other jobs, wall > cpu shows the contention; on CUDA it is the host's launch cost);
+``substeps/s`` = W * substeps / step time (world-substeps per second); ``tet solves/s`` =
+W * substeps * iterations * T / step time (one solve = one fixed-corotated tet projected once: its
+deviatoric and hydrostatic constraints); ``x real time`` = W * dt / step time. ``--clock cpu``
+computes the rates from CPU time instead (for a CPU that other jobs share).
 A speed number, not a test: nothing here is asserted.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
 import time
@@ -46,22 +50,28 @@ class Row:
     tets: int
     warmup_s: float
     step_s: float
+    cpu_step_s: float  # process CPU time per step (host): close to step_s on an unloaded CPU
     reps: int
     substeps: int
     iterations: int
     dt: float
+    clock: str = "wall"  # the time the rates are computed from: "wall" (step_s) or "cpu" (cpu_step_s)
+
+    @property
+    def t(self) -> float:
+        return self.cpu_step_s if self.clock == "cpu" else self.step_s
 
     @property
     def substeps_per_s(self) -> float:
-        return self.worlds * self.substeps / self.step_s
+        return self.worlds * self.substeps / self.t
 
     @property
     def tet_solves_per_s(self) -> float:
-        return self.worlds * self.substeps * self.iterations * self.tets / self.step_s
+        return self.worlds * self.substeps * self.iterations * self.tets / self.t
 
     @property
     def realtime(self) -> float:
-        return self.worlds * self.dt / self.step_s
+        return self.worlds * self.dt / self.t
 
 
 def _sync(device: str) -> None:
@@ -98,6 +108,7 @@ def bench_one(scene_name: str, worlds: int, args, schedule: str | None) -> Row:
 
     run = (lambda: wp.capture_launch(graph)) if graph is not None else step
     reps, elapsed = 0, 0.0
+    c0 = time.process_time()
     t0 = time.perf_counter()
     while reps < args.max_reps and (elapsed < args.min_time or reps < args.min_reps):
         run()
@@ -107,11 +118,12 @@ def bench_one(scene_name: str, worlds: int, args, schedule: str | None) -> Row:
         elapsed = time.perf_counter() - t0
     _sync(device)
     elapsed = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     x = state.positions.numpy()
     if not np.all(np.isfinite(x)):
         print(f"warning: {scene_name} W={worlds} produced non-finite positions", file=sys.stderr)
-    return Row(scene_name, solver.schedule, worlds, model.num_tets, warmup, elapsed / reps, reps,
-               args.substeps, args.iterations, args.dt)  # fmt: skip
+    return Row(scene_name, solver.schedule, worlds, model.num_tets, warmup, elapsed / reps, cpu / reps, reps,
+               args.substeps, args.iterations, args.dt, args.clock)  # fmt: skip
 
 
 def _fmt_rate(x: float) -> str:
@@ -122,11 +134,11 @@ def _fmt_rate(x: float) -> str:
 
 
 def print_table(rows: list[Row], title: str) -> None:
-    header = ["scene", "schedule", "W", "tets", "warm-up s", "step ms", "reps", "substeps/s", "tet solves/s",
-              "x real time"]  # fmt: skip
+    header = ["scene", "schedule", "W", "tets", "warm-up s", "step ms", "cpu ms", "reps", "substeps/s",
+              "tet solves/s", "x real time"]  # fmt: skip
     body = [[r.scene, r.schedule, str(r.worlds), str(r.tets), f"{r.warmup_s:.3f}", f"{r.step_s * 1e3:.2f}",
-             str(r.reps), _fmt_rate(r.substeps_per_s), _fmt_rate(r.tet_solves_per_s), f"{r.realtime:.2f}"]
-            for r in rows]  # fmt: skip
+             f"{r.cpu_step_s * 1e3:.2f}", str(r.reps), _fmt_rate(r.substeps_per_s), _fmt_rate(r.tet_solves_per_s),
+             f"{r.realtime:.2f}"] for r in rows]  # fmt: skip
     try:
         from rich.console import Console
         from rich.table import Table
@@ -149,8 +161,6 @@ def _machine(device: str) -> str:
     d = wp.get_device(device)
     if d.is_cuda:
         return f"{d.name} (CUDA)"
-    import os
-
     return f"{platform.processor() or platform.machine()} CPU, {os.cpu_count()} cores (Warp CPU: 1 thread per kernel)"
 
 
@@ -167,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-time", type=float, default=1.0, help="time each configuration at least this long, s")
     p.add_argument("--min-reps", type=int, default=2, help="and at least this many steps")
     p.add_argument("--max-reps", type=int, default=1000, help="and at most this many steps")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="compute the rates from wall time (default) or from process CPU time (a shared CPU)")
     p.add_argument("--no-graph", action="store_true", help="on CUDA, launch directly instead of replaying a graph")
     args = p.parse_args(argv)
     try:
@@ -188,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     load_s = time.perf_counter() - t0
     print(f"device: {_machine(args.device)}; warp {wp.config.version}; kernel cache {wp.config.kernel_cache_dir}")
     print(f"kernel module load: {load_s:.2f} s (includes compiling when the cache is cold)")
+    if hasattr(os, "getloadavg"):
+        print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"substeps {args.substeps}, iterations {args.iterations}, dt {args.dt} s; each row timed >= "
           f"{args.min_time} s (>= {args.min_reps}, <= {args.max_reps} steps)", flush=True)  # fmt: skip
 
@@ -199,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                 r = rows[-1]
                 print(f"  {scene_name:>6} {r.schedule:>8} W={w:<5} step {r.step_s * 1e3:9.2f} ms "
                       f"({r.reps} reps, warm-up {r.warmup_s:.2f} s)", flush=True)  # fmt: skip
-    print_table(rows, f"XPBD step throughput on {_machine(args.device)}")
+    print_table(rows, f"XPBD step throughput on {_machine(args.device)} (rates from {args.clock} time)")
     return 0
 
 
