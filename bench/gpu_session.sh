@@ -85,17 +85,18 @@ if [[ $TINY == 1 ]]; then
   MPPI_SCHEDULES=(serial fused fused_shared)
   MPPI_ARGS=(--rollouts 2 --reps 1)
   SIM_ARGS=(--worlds 2 --min-time 0.05 --min-reps 1 --max-reps 2 --schedule serial,fused)
-  PYTEST_FILES=(tests/test_gpu_path.py)
+  PYTEST_ARGS=(tests/test_gpu_path.py)
   EXPERIMENT_REPEATS=1
 else
   MPPI_SCHEDULES=(parallel fused fused_shared fused:64)
   MPPI_ARGS=(--rollouts 1 300 500 700 1000 4096 --reps 30)
   SIM_ARGS=(--worlds 1,300,700,4096 --min-time 0.3 --schedule parallel,fused)
-  PYTEST_FILES=(tests/test_gpu_path.py)
+  # only the CUDA tests: the kit's warp has no CPU compiler (warp-clang) on the GPU machine
+  PYTEST_ARGS=(tests/test_gpu_path.py -k on_cuda)
 fi
 
 # ---- 1. correctness on the device --------------------------------------------------------------
-step pytest "$(pct 15)" python3 -m pytest -q -p no:cacheprovider "${PYTEST_FILES[@]}" -rs 2>&1 | tee "$OUT/pytest.txt"
+step pytest "$(pct 15)" python3 -m pytest -q -p no:cacheprovider "${PYTEST_ARGS[@]}" -rs 2>&1 | tee "$OUT/pytest.txt"
 
 # ---- 2. the MPPI benchmark (the table): one process per schedule, so that a device fault
 #         in one cannot take the others down; merged afterwards ---------------------------------

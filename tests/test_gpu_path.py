@@ -104,7 +104,7 @@ def test_fused_matches_parallel_on_cuda(scene, shared):
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 @pytest.mark.parametrize("schedule", ["parallel", "fused", "fused_shared"])
-def test_graph_capture_replays_the_step(schedule):
+def test_graph_capture_replays_the_step_on_cuda(schedule):
     model = make_scene("liver").build("cuda")
     solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule.replace("_shared", ""))
     solver.fused_shared = schedule.endswith("_shared")
