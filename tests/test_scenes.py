@@ -203,3 +203,10 @@ def test_with_grippers(scenes):
     s = scenes["patch"].with_grippers([[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0]])
     assert s.build().num_grippers == 2
     assert len(scenes["patch"].gripper_points) == 1  # the original is unchanged
+
+
+def test_grippers_hold_the_liver_not_the_bed(scenes):
+    s = scenes["liver"]
+    near_bed = np.array([-0.14, -0.09, gen.BED_THICKNESS])  # over the bed, beyond the liver's outline
+    grasped = s.grasped_nodes(near_bed)
+    assert len(grasped) >= 1 and np.all(np.isin(grasped, _liver_nodes(s)))
