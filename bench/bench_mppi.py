@@ -53,7 +53,7 @@ BYTES_PER_TET_PROJECTION = 196
 # datasheet FP32 (non-tensor) rates, TFLOP/s, and memory bandwidths, TB/s: leads only (measured below)
 DATASHEET = {"H200": (66.9, 4.8), "H100 PCIe": (51.2, 2.0), "H100": (66.9, 3.35)}
 
-SCHEDULES = ("serial", "parallel", "fused", "fused_shared")
+SCHEDULES = ("serial", "parallel", "fused", "fused_shared", "fused_fast", "fused_shared_fast")
 DEFAULT_ROLLOUTS_CUDA = (1, 300, 500, 700, 1000, 4096)
 DEFAULT_ROLLOUTS_CPU = (8, 32)
 
@@ -188,18 +188,18 @@ def bench_task(scene, model):
     return Task.from_points(scene, model, p[None], (p + np.array([0.0, 0.01, 0.0]))[None])
 
 
-def parse_schedule(label: str) -> tuple[str, bool, int | None]:
-    """'parallel' | 'serial' | 'fused' | 'fused_shared', optionally ':B' (threads per world) ->
-    (solver schedule, shared positions, block dim)."""
+def parse_schedule(label: str) -> tuple[str, bool, bool, int | None]:
+    """A bench label (one of SCHEDULES, a fused one optionally with ':B' threads per world) ->
+    (solver schedule, shared positions, fast math, block dim)."""
     name, _, bd = label.partition(":")
     if name not in SCHEDULES or (bd and not (bd.isdigit() and name.startswith("fused") and 1 <= int(bd) <= 1024)):
         raise ValueError(f"schedule {label!r}: allowed {SCHEDULES}, fused ones optionally with ':B', 1 <= B <= 1024")
-    return name.replace("_shared", ""), name.endswith("_shared"), int(bd) if bd else None
+    return name.split("_")[0], "_shared" in name, name.endswith("_fast"), int(bd) if bd else None
 
 
 def configure(solver, label: str) -> None:
     """Set a solver's schedule from a bench label (read by XPBDSolver.step at every call)."""
-    solver.schedule, solver.fused_shared, solver.fused_block_dim = parse_schedule(label)
+    solver.schedule, solver.fused_shared, solver.fused_fast_math, solver.fused_block_dim = parse_schedule(label)
 
 
 def _times(fn, reps: int) -> list[float]:

@@ -12,7 +12,7 @@
 #   0. wheels from .whl into /tmp/site (trimesh, meshio, tyro + its needs), environment report
 #   1. pytest tests/test_gpu_path.py on CUDA (fused == parallel, graph replay, both fused variants)
 #   2. bench/bench_mppi.py --device cuda (patch + liver; M = 1 300 500 700 1000 4096; schedules parallel,
-#      fused, fused_shared, fused:64, one process each, merged)
+#      fused, fused_shared, fused_shared_fast, fused_shared:64, one process each, merged)
 #   3. tissue-mppi experiment --device cuda (patch + liver), through app.cmd_experiment directly
 #      (app.cli would import the web app and viser, which the GPU machine lacks)
 #   4. bench/bench_sim.py --device cuda --schedule parallel,fused
@@ -82,13 +82,14 @@ for name in ("numpy", "scipy", "trimesh", "meshio", "tyro", "rich", "matplotlib"
 EOF
 
 if [[ $TINY == 1 ]]; then
-  MPPI_SCHEDULES=(serial fused fused_shared)
+  MPPI_RUNS=("serial|mppi sim" "fused|mppi" "fused_shared|mppi sim" "fused_shared_fast|mppi")
   MPPI_ARGS=(--rollouts 2 --reps 1)
   SIM_ARGS=(--worlds 2 --min-time 0.05 --min-reps 1 --max-reps 2 --schedule serial,fused)
   PYTEST_ARGS=(tests/test_gpu_path.py)
   EXPERIMENT_REPEATS=1
 else
-  MPPI_SCHEDULES=(parallel fused fused_shared fused:64)
+  # schedule|modes: the predictor-only rows ("sim") for the baseline and the expected best only
+  MPPI_RUNS=("parallel|mppi sim" "fused|mppi" "fused_shared|mppi sim" "fused_shared_fast|mppi" "fused_shared:64|mppi")
   MPPI_ARGS=(--rollouts 1 300 500 700 1000 4096 --reps 30)
   SIM_ARGS=(--worlds 1,300,700,4096 --min-time 0.3 --schedule parallel,fused)
   # only the CUDA tests: the kit's warp has no CPU compiler (warp-clang) on the GPU machine
@@ -96,18 +97,18 @@ else
 fi
 
 # ---- 1. correctness on the device --------------------------------------------------------------
-step pytest "$(pct 15)" python3 -m pytest -q -p no:cacheprovider "${PYTEST_ARGS[@]}" -rs 2>&1 | tee "$OUT/pytest.txt"
+step pytest "$(pct 20)" python3 -m pytest -q -p no:cacheprovider "${PYTEST_ARGS[@]}" -rs 2>&1 | tee "$OUT/pytest.txt"
 
 # ---- 2. the MPPI benchmark (the issue's table): one process per schedule, so that a device fault
 #         in one cannot take the others down; merged afterwards ---------------------------------
-n=${#MPPI_SCHEDULES[@]}
+n=${#MPPI_RUNS[@]}
 each=$(( $(pct 55) / n ))
 dirs=()
-for i in "${!MPPI_SCHEDULES[@]}"; do
-  sched=${MPPI_SCHEDULES[$i]}
+for run in "${MPPI_RUNS[@]}"; do
+  sched=${run%%|*}; read -r -a modes <<<"${run#*|}"
   d="$WORK/mppi_${sched//:/_}"; dirs+=("$d")
   step "bench_mppi $sched" "$each" python3 bench/bench_mppi.py --device "$DEVICE" --scenes patch liver \
-    --schedules "$sched" "${MPPI_ARGS[@]}" --out "$d"
+    --schedules "$sched" --modes "${modes[@]}" "${MPPI_ARGS[@]}" --out "$d"
 done
 python3 bench/bench_mppi.py --merge "${dirs[@]}" --out "$WORK/mppi" > /dev/null
 cp "$WORK"/mppi/bench_mppi.json "$WORK"/mppi/bench_mppi.md "$OUT"/ 2>/dev/null
@@ -154,17 +155,28 @@ if j.exists():
     card = rows[0]["device"] if rows else "?"
     print(f"card: {card}; FP32 {lim.get('fp32_tflops', float('nan')):.1f} TFLOP/s, copy "
           f"{lim.get('bandwidth_tbs', float('nan')):.2f} TB/s ({lim.get('limits_source')})")
-    print("| scene | mode | schedule | M | ms/iter | capture ms | % FP32 |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        if r["error"]:
-            print(f"| {r['scene']} | {r['mode']} | {r['schedule']} | {r['rollouts']} | FAILED: {r['error'][:50]} | | |")
-        else:
-            cap = r["capture_s"]
-            cap = "-" if cap != cap else f"{cap * 1e3:.0f}"
-            frac = r["fraction_of_fp32"]
-            frac = "-" if frac != frac else f"{100 * frac:.1f}"
-            print(f"| {r['scene']} | {r['mode']} | {r['schedule']} | {r['rollouts']} | {r['median_s'] * 1e3:.3f} | {cap} | {frac} |")
+    print("ms per MPPI iteration (mode mppi) / per predictor rollout (mode sim); [% of FP32] for the best")
+    scheds = list(dict.fromkeys(r["schedule"] for r in rows if r["schedule"] != "?"))
+    for bad in (r for r in rows if r["error"]):
+        print(f"FAILED {bad['scene']} {bad['mode']} {bad['schedule']} M={bad['rollouts']}: {bad['error'][:100]}")
+    for mode in ("mppi", "sim"):
+        keys = list(dict.fromkeys((r["scene"], r["rollouts"]) for r in rows if r["mode"] == mode and not r["error"]))
+        if not keys:
+            continue
+        print(f"| {mode}: scene | M | " + " | ".join(scheds) + " | capture ms (best) |")
+        print("|---|---|" + "---|" * (len(scheds) + 1))
+        for scene, M in keys:
+            cell, best = [], None
+            for sc in scheds:
+                r = [x for x in rows if (x["scene"], x["rollouts"], x["mode"], x["schedule"]) == (scene, M, mode, sc)
+                     and not x["error"]]
+                cell.append(f"{r[0]['median_s'] * 1e3:.3f}" if r else "-")
+                if r and (best is None or r[0]["median_s"] < best["median_s"]):
+                    best = r[0]
+            frac = best["fraction_of_fp32"]
+            cap = best["capture_s"]
+            cell[scheds.index(best["schedule"])] += "" if frac != frac else f" [{100 * frac:.1f}%]"
+            print(f"| {scene} | {M} | " + " | ".join(cell) + " | " + ("-" if cap != cap else f"{cap * 1e3:.0f}") + " |")
 log = work / "experiment" / "experiment.log"
 if log.exists():
     lines = [l for l in log.read_text().splitlines() if l.strip()]

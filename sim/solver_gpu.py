@@ -137,7 +137,6 @@ def fused_control_step(
         block_sync()
 
 
-@wp.kernel
 def step_worlds_fused(
     # Model:
     inv_mass: wp.array(dtype=float),
@@ -185,7 +184,6 @@ def step_worlds_fused(
     )  # fmt: skip
 
 
-@wp.kernel
 def step_worlds_fused_shared(
     # Model:
     inv_mass: wp.array(dtype=float),
@@ -245,6 +243,25 @@ def step_worlds_fused_shared(
         x[w, i] = xs[w, i]
 
 
+_fused_global_py = step_worlds_fused
+_fused_shared_py = step_worlds_fused_shared
+step_worlds_fused = wp.kernel(_fused_global_py)
+step_worlds_fused_shared = wp.kernel(_fused_shared_py)
+# the same two kernels compiled with fast math (approximate division and square roots: results differ
+# from the reference in the last bits; a separate module since fast_math is a module option)
+_FAST = {"fast_math": True, "enable_backward": False}
+step_worlds_fused_fast = wp.kernel(_fused_global_py, name="step_worlds_fused_fast", module="unique",
+                                   module_options=_FAST)  # fmt: skip
+step_worlds_fused_shared_fast = wp.kernel(_fused_shared_py, name="step_worlds_fused_shared_fast", module="unique",
+                                          module_options=_FAST)  # fmt: skip
+KERNELS = {  # (shared positions, fast math) -> kernel
+    (False, False): step_worlds_fused,
+    (True, False): step_worlds_fused_shared,
+    (False, True): step_worlds_fused_fast,
+    (True, True): step_worlds_fused_shared_fast,
+}
+
+
 def default_block_dim(model, device: str) -> int:
     """Threads per world: the largest colour rounded up to a warp (32), at most 256; 1 on CPU unless
     ``wp.config.enable_cpu_blocks`` (then 8, enough to exercise the barriers)."""
@@ -258,13 +275,16 @@ def default_block_dim(model, device: str) -> int:
 class FusedStepper:
     """Device-side colour offsets and launch settings for one model (built once per solver)."""
 
-    def __init__(self, model, block_dim: int | None = None, shared: bool | None = None) -> None:
+    def __init__(
+        self, model, block_dim: int | None = None, shared: bool | None = None, fast_math: bool = False
+    ) -> None:
         self.model = model
         self.block_dim = int(block_dim) if block_dim else default_block_dim(model, model.device)
         fits = model.num_nodes <= SHARED_NODE_CAPACITY
         if shared and not fits:
             raise ValueError(f"fused_shared needs num_nodes <= {SHARED_NODE_CAPACITY}, the model has {model.num_nodes}")
         self.shared = bool(shared) and fits
+        self.kernel = KERNELS[(self.shared, bool(fast_math))]
         self.tet_offsets = wp.array(np.asarray(model.tet_colour_offsets, np.int32), dtype=int, device=model.device)
         self.attach_offsets = wp.array(
             np.asarray(model.attach_colour_offsets, np.int32), dtype=int, device=model.device
@@ -275,7 +295,7 @@ class FusedStepper:
         m = self.model
         use_support = int(np.isfinite(m.support_height))
         wp.launch_tiled(
-            step_worlds_fused_shared if self.shared else step_worlds_fused, dim=[num_worlds], block_dim=self.block_dim,
+            self.kernel, dim=[num_worlds], block_dim=self.block_dim,
             inputs=[m.node_inv_mass, m.damping, solver._gravity, m.grasp_node, m.grasp_gripper, m.grasp_offset,
                     m.tets, self.tet_offsets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
                     m.poisson_ratio, m.attach_nodes_a, m.attach_weights_a, m.attach_nodes_b, m.attach_weights_b,
@@ -288,10 +308,16 @@ class FusedStepper:
 def step_fused(solver, num_worlds: int, h: float, s, grip_end, x, v) -> None:
     """The ``schedule="fused"`` body of ``XPBDSolver.step`` (called from sim/solver.py).
 
-    Optional solver attributes: ``fused_block_dim`` (threads per world; default from the colours)
-    and ``fused_shared`` (positions in shared memory; default False)."""
-    key = (id(solver.model), getattr(solver, "fused_block_dim", None), bool(getattr(solver, "fused_shared", False)))
+    Optional solver attributes: ``fused_block_dim`` (threads per world; default from the colours),
+    ``fused_shared`` (positions in shared memory; default False) and ``fused_fast_math`` (the kernels
+    compiled with fast math; default False)."""
+    key = (
+        id(solver.model),
+        getattr(solver, "fused_block_dim", None),
+        bool(getattr(solver, "fused_shared", False)),
+        bool(getattr(solver, "fused_fast_math", False)),
+    )
     if getattr(solver, "_fused_key", None) != key:
-        solver._fused = FusedStepper(solver.model, key[1], key[2])
+        solver._fused = FusedStepper(solver.model, key[1], key[2], key[3])
         solver._fused_key = key
     solver._fused.launch(solver, num_worlds, h, s, grip_end, x, v)

@@ -31,12 +31,13 @@ def cpu_blocks():
     wp.config.enable_cpu_blocks = old
 
 
-def _run(model, schedule: str, device: str, block_dim: int | None = None, shared: bool = False, steps: int = 3,
-         worlds: int = 3):  # fmt: skip
+def _run(model, schedule: str, device: str, block_dim: int | None = None, shared: bool = False, fast: bool = False,
+         steps: int = 3, worlds: int = 3):  # fmt: skip
     """Positions (W, N, 3) after ``steps`` control steps with the grippers moving differently per world."""
     solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule)
     solver.fused_block_dim = block_dim
     solver.fused_shared = shared
+    solver.fused_fast_math = fast
     state, ctl = make_state(model, worlds), make_control(model, worlds)
     g0 = ctl.gripper_targets.numpy()
     push = np.array([0.004, -0.002, 0.001], np.float32)
@@ -93,13 +94,18 @@ def test_fused_shared_refuses_a_mesh_too_large_for_shared_memory():
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 @pytest.mark.parametrize("scene", ["patch", "liver"])
-@pytest.mark.parametrize("shared", [False, True], ids=["global", "shared"])
-def test_fused_matches_parallel_on_cuda(scene, shared):
+@pytest.mark.parametrize(("shared", "fast"), [(False, False), (True, False), (True, True)],
+                         ids=["global", "shared", "shared_fast_math"])  # fmt: skip
+def test_fused_matches_parallel_on_cuda(scene, shared, fast):
     model = make_scene(scene).build("cuda").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
     x_ref, _ = _run(model, "parallel", "cuda")
-    x, _ = _run(model, "fused", "cuda", shared=shared)
+    x, _ = _run(model, "fused", "cuda", shared=shared, fast=fast)
     moved = np.abs(x_ref - model.rest_positions_np).max()
-    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-5 * max(moved, 1.0))
+    assert moved > 1e-3
+    # IEEE: the same operations in the same order (FMA contraction may differ between the kernels);
+    # fast math: approximate division / square root, so a looser bound, still far below the motion
+    tol = (1e-3 if fast else 1e-5) * moved
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=tol)
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
