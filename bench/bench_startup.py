@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -62,12 +63,15 @@ print(json.dumps(dict(import_s=t_import, init_s=t_init, load_s=t_load, first_ste
 
 def run_child(cache: str, device: str, modules: str) -> dict:
     env = dict(os.environ, TISSUE_MPPI_KERNEL_CACHE=cache)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     out = subprocess.run([sys.executable, "-c", CHILD, device, modules], env=env, cwd=ROOT, capture_output=True,
                          text=True, check=True)  # fmt: skip
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     res = json.loads(out.stdout.strip().splitlines()[-1])
     res["process_s"] = wall
+    res["cpu_s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return res
 
 
@@ -78,7 +82,9 @@ def run_settle(cache: str, device: str, out_dir: str) -> float:
     cmd += ["settle", "--scene", "patch", "--gripper-offset-mm", "2,0,0", "--device", device,
             "--out", str(Path(out_dir) / "settle.npz")]  # fmt: skip
     t0 = time.perf_counter()
-    subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, check=False)
+    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        print(f"settle exited {done.returncode}: {(done.stdout + done.stderr).strip()[-300:]}")
     return time.perf_counter() - t0
 
 
@@ -93,10 +99,12 @@ def main() -> int:
         rows = [("cold (empty cache)", run_child(cache, args.device, args.modules)),
                 ("warm (same cache)", run_child(cache, args.device, args.modules))]  # fmt: skip
         print(f"device {args.device}; kernel modules loaded: {', '.join(rows[0][1]['modules'])}")
-        print(f"{'run':<20} {'import s':>9} {'init s':>7} {'module load s':>14} {'first step s':>13} {'process s':>10}")
+        print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (wall time grows with it)")
+        print(f"{'run':<20} {'import s':>9} {'init s':>7} {'module load s':>14} {'first step s':>13} {'process s':>10} "
+              f"{'process CPU s':>14}")  # fmt: skip
         for name, r in rows:
             print(f"{name:<20} {r['import_s']:9.2f} {r['init_s']:7.2f} {r['load_s']:14.2f} {r['first_step_s']:13.3f} "
-                  f"{r['process_s']:10.2f}")  # fmt: skip
+                  f"{r['process_s']:10.2f} {r['cpu_s']:14.2f}")  # fmt: skip
             print(" " * 20 + "  module load: " + ", ".join(f"{k} {v:.2f} s" for k, v in r["modules"].items()))
     if args.settle:
         with tempfile.TemporaryDirectory(prefix="tissue-mppi-cache-") as cache, tempfile.TemporaryDirectory() as out:
