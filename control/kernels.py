@@ -122,23 +122,32 @@ def safety_cost(
     force_limit: float,
     force_weight: float,
     hard_penalty: float,
+    record: int,
     # Data in:
     strain_now: wp.array2d(dtype=float),
     force_now: wp.array2d(dtype=wp.vec3),
+    strain_bias: wp.array(dtype=float),
     # Data in/out:
     peak_strain: wp.array(dtype=float),
     peak_force: wp.array(dtype=float),
     cost: wp.array(dtype=float),
+    # Data out:
+    recorded_strain: wp.array(dtype=float),
 ):
     """Safety g(x) <= 0 (eq. 1f) as penalties on this step's worst tet strain and gripper force.
 
     J[m] += w_s (max(0, s - s_soft) / s_lim)^2 + w_f (max(0, f - f_soft) / f_lim)^2, plus ``hard_penalty``
     (and the same quadratic growth) when s > s_lim or f > f_lim. ``peak_*`` track the horizon maxima.
+    s is the predicted strain minus ``strain_bias[0]`` (the predictor's measured over-estimate, 0 when
+    not corrected). With ``record``, world 0's uncorrected s is written to ``recorded_strain[0]``.
     """
     m = wp.tid()
     s = wp.float32(-1.0e30)
     for t in range(strain_now.shape[1]):
         s = wp.max(s, strain_now[m, t])
+    if record != 0 and m == 0:
+        recorded_strain[0] = s
+    s = s - strain_bias[0]
     f = wp.float32(0.0)
     for g in range(force_now.shape[1]):
         f = wp.max(f, wp.length(force_now[m, g]))
@@ -157,6 +166,65 @@ def safety_cost(
         if f > force_limit:
             c += hard_penalty * (1.0 + (f - force_limit) / force_limit)
     cost[m] = cost[m] + c
+
+
+@wp.kernel
+def update_strain_bias(
+    # Params:
+    rate: float,
+    # Data in:
+    plant_strain: wp.array2d(dtype=float),
+    predicted: wp.array(dtype=float),
+    counter: wp.array(dtype=int),
+    # Data in/out:
+    bias: wp.array(dtype=float),
+):
+    """Offset correction of the predictor's strain (one thread): b <- (1 - r) b + r (s_pred - s_plant), with
+    s_pred world 0's (the nominal sequence's) predicted peak strain one step ahead, made at the previous
+    iteration, and s_plant the plant's peak strain now. A truncated XPBD solve over-estimates local strain
+    near moving grasps; b removes that systematic part so that the penalty acts on the plant's scale."""
+    s = wp.float32(-1.0e30)
+    for t in range(plant_strain.shape[1]):
+        s = wp.max(s, plant_strain[0, t])
+    if counter[0] > 0:
+        bias[0] = (1.0 - rate) * bias[0] + rate * (predicted[0] - s)
+
+
+@wp.kernel
+def integrate_goal_offset(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    point_tet: wp.array(dtype=int),
+    point_weights: wp.array(dtype=wp.vec4),
+    # Params:
+    gain: float,
+    radius: float,
+    cap: float,
+    # Data in:
+    goals: wp.array(dtype=wp.vec3),
+    x_plant: wp.array2d(dtype=wp.vec3),
+    # Data in/out:
+    offset: wp.array(dtype=wp.vec3),
+    # Data out:
+    goals_eff: wp.array(dtype=wp.vec3),
+):
+    """Integral action against model-plant mismatch, one thread per target p.
+
+    The predictor's equilibrium differs from the plant's (softer material, truncated solve), which leaves
+    a steady offset. With e = y*_p - y_p(plant): o_p <- o_p + gain e once |e| < radius, |o_p| <= cap; the
+    rollouts track y*_p + o_p. gain = 0 leaves the goals as they are.
+    """
+    p = wp.tid()
+    t = point_tet[p]
+    b = point_weights[p]
+    x = x_plant
+    y = x[0, tets[t, 0]] * b[0] + x[0, tets[t, 1]] * b[1] + x[0, tets[t, 2]] * b[2] + x[0, tets[t, 3]] * b[3]
+    e = goals[p] - y
+    o = offset[p]
+    if gain > 0.0 and wp.length(e) < radius:
+        o = clamp_norm(o + e * gain, cap)
+    offset[p] = o
+    goals_eff[p] = goals[p] + o
 
 
 @wp.kernel

@@ -45,7 +45,12 @@ class MPPIConfig:
     shift_fill: after the shift, the last control is repeated ("last") or zeroed ("zero").
     rate_limit: max gripper displacement per control step, m. substeps / iterations: predictor solver.
     stiffness_scale: predictor E = scale x plant E (model-plant mismatch). safety: evaluate strain and
-    force penalties in the rollouts. use_cuda_graph: capture the iteration (default: on CUDA).
+    force penalties in the rollouts. gravity: the predictor simulates gravity (off: a lighter model, e.g.
+    for a patch resting on its support). strain_correction: rate r of the online estimate of the predictor's
+    strain over-estimate (0: off; needs ``zero_sample``), see ``kernels.update_strain_bias``.
+    integral_gain / _radius / _cap: integral action on the goals against the steady offset of a
+    mismatched model (0: off), see ``kernels.integrate_goal_offset``.
+    use_cuda_graph: capture the iteration (default: on CUDA).
     """
 
     rollouts: int = 32
@@ -64,6 +69,11 @@ class MPPIConfig:
     stiffness_scale: float = 0.7
     seed: int = 0
     safety: bool = True
+    gravity: bool = True
+    strain_correction: float = 0.5
+    integral_gain: float = 0.3
+    integral_radius: float = 0.006
+    integral_cap: float = 0.006
     use_cuda_graph: bool | None = None
 
     def __post_init__(self) -> None:
@@ -72,12 +82,17 @@ class MPPIConfig:
             "temperature": self.temperature > 0, "ess_fraction": 0 < self.ess_fraction <= 1,
             "noise_std": self.noise_std >= 0, "noise_beta": 0 <= self.noise_beta < 1,
             "rate_limit": self.rate_limit > 0, "substeps": self.substeps >= 1, "iterations": self.iterations >= 1,
-            "stiffness_scale": self.stiffness_scale > 0, "shift_fill": self.shift_fill in SHIFT_FILLS,
+            "stiffness_scale": self.stiffness_scale > 0, "strain_correction": 0 <= self.strain_correction <= 1,
+            "integral_gain": 0 <= self.integral_gain <= 1, "integral_radius": self.integral_radius > 0,
+            "integral_cap": self.integral_cap >= 0,
+            "shift_fill": self.shift_fill in SHIFT_FILLS,
         }  # fmt: skip
         allowed = {
             "rollouts": ">= 2", "horizon": ">= 1", "dt": "> 0 s", "temperature": "> 0", "ess_fraction": "in (0, 1]",
             "noise_std": ">= 0 m", "noise_beta": "in [0, 1)", "rate_limit": "> 0 m", "substeps": ">= 1",
-            "iterations": ">= 1", "stiffness_scale": "> 0", "shift_fill": f"one of {SHIFT_FILLS}",
+            "iterations": ">= 1", "stiffness_scale": "> 0", "strain_correction": "in [0, 1]",
+            "integral_gain": "in [0, 1]", "integral_radius": "> 0 m", "integral_cap": ">= 0 m",
+            "shift_fill": f"one of {SHIFT_FILLS}",
         }  # fmt: skip
         for key, ok in checks.items():
             if not ok:
@@ -96,7 +111,8 @@ class MPPIConfig:
         """The same budget with eqs. (11)-(14) exactly: i.i.d. noise, fixed lambda, no nominal sample,
         zero-filled shift."""
         return dataclasses.replace(
-            self, adaptive_temperature=False, noise_beta=0.0, zero_sample=False, shift_fill="zero"
+            self, adaptive_temperature=False, noise_beta=0.0, zero_sample=False, shift_fill="zero",
+            strain_correction=0.0, integral_gain=0.0,
         )
 
 
@@ -115,7 +131,7 @@ class MPPI:
         self.scene = scene
         self.task = task
         self.device = device
-        base = scene.build(device=device)
+        base = scene.build(device=device, gravity=cfg.gravity)
         self.model = base.with_material(youngs_modulus=cfg.stiffness_scale * scene.material.youngs_modulus)
         self.solver = XPBDSolver(self.model, substeps=cfg.substeps, iterations=cfg.iterations)
         M, H, G = cfg.rollouts, cfg.horizon, self.model.num_grippers
@@ -139,14 +155,19 @@ class MPPI:
         self._command = wp.zeros(G, dtype=wp.vec3, device=dev)
         self._last_control = wp.zeros(G, dtype=wp.vec3, device=dev)
         self._counter = wp.zeros(1, dtype=int, device=dev)
+        self._strain_bias = wp.zeros(1, dtype=float, device=dev)
+        self._predicted_strain = wp.zeros(1, dtype=float, device=dev)
         self._point_tet = wp.array(task.point_tet.astype(np.int32), dtype=int, device=dev)
         self._point_weights = wp.array(task.point_weights.astype(np.float32), dtype=wp.vec4, device=dev)
         self._goals = wp.array(task.goals.astype(np.float32), dtype=wp.vec3, device=dev)
+        self._goals_eff = wp.array(task.goals.astype(np.float32), dtype=wp.vec3, device=dev)
+        self._goal_offset = wp.zeros(task.num_points, dtype=wp.vec3, device=dev)
         # branches settled here
         self._adaptive = int(cfg.adaptive_temperature)
         self._zero_sample = int(cfg.zero_sample)
         self._fill_last = int(cfg.shift_fill == "last")
         self._ess_target = float(cfg.ess_fraction * M)
+        self._correct_strain = cfg.safety and cfg.zero_sample and cfg.strain_correction > 0
         w = task.weights
         self._strain_soft = float(task.strain_margin * task.strain_limit)
         finite_force = np.isfinite(task.force_limit)
@@ -169,12 +190,15 @@ class MPPI:
         for k, g in enumerate(goals):
             self.task.set_goal(k, g)
         self._goals.assign(self.task.goals.astype(np.float32))
+        self._goal_offset.zero_()
 
     def reset(self) -> None:
         """Forget the nominal sequence (zero controls) and restart the noise stream."""
         self._nominal.zero_()
         self._last_control.zero_()
         self._counter.zero_()
+        self._strain_bias.zero_()
+        self._goal_offset.zero_()
         self.iteration = 0
 
     def nominal(self) -> np.ndarray:
@@ -215,6 +239,7 @@ class MPPI:
         self.last_stats = {
             "cost_min": float(s[0]), "cost_mean": float(s[1]), "temperature": float(s[2]),
             "ess": float(s[3]), "invalid_rollouts": float(s[4]), "cost_sample0": float(s[5]),
+            "strain_bias": float(self._strain_bias.numpy()[0]) if self._correct_strain else 0.0,
             "iteration_s": self.last_iteration_s,
         }  # fmt: skip
         return cmd
@@ -229,6 +254,19 @@ class MPPI:
         self._peak_force.zero_()
         reset_worlds(plant_state, self.state)
         wp.launch(
+            K.integrate_goal_offset, dim=P,
+            inputs=[self.model.tets, self._point_tet, self._point_weights, float(cfg.integral_gain),
+                    float(cfg.integral_radius), float(cfg.integral_cap), self._goals, plant_state.positions],
+            outputs=[self._goal_offset, self._goals_eff], device=dev,
+        )  # fmt: skip
+        if self._correct_strain:
+            plant_strain, _ = self.solver.compute_diagnostics(plant_state)
+            wp.launch(
+                K.update_strain_bias, dim=1,
+                inputs=[float(cfg.strain_correction), plant_strain, self._predicted_strain, self._counter],
+                outputs=[self._strain_bias], device=dev,
+            )  # fmt: skip
+        wp.launch(
             K.sample_controls, dim=(M, G),
             inputs=[self._lo, self._hi, self._axis_mask, int(cfg.seed), float(cfg.noise_std), float(cfg.noise_beta),
                     float(cfg.rate_limit), self._zero_sample, float(w.control_rate), float(w.smoothness),
@@ -240,7 +278,7 @@ class MPPI:
             weight = w.tracking + (w.terminal if t == H - 1 else 0.0)
             wp.launch(
                 K.tracking_cost, dim=(M, P),
-                inputs=[self.model.tets, self._point_tet, self._point_weights, float(weight), self._goals,
+                inputs=[self.model.tets, self._point_tet, self._point_weights, float(weight), self._goals_eff,
                         self.state.positions], outputs=[self._cost], device=dev,
             )  # fmt: skip
             if cfg.safety:
@@ -248,8 +286,9 @@ class MPPI:
                 wp.launch(
                     K.safety_cost, dim=M,
                     inputs=[self._strain_soft, float(task.strain_limit), float(w.strain), self._force_soft,
-                            self._force_limit, self._force_weight, float(w.hard_penalty), strain, force],
-                    outputs=[self._peak_strain, self._peak_force, self._cost], device=dev,
+                            self._force_limit, self._force_weight, float(w.hard_penalty),
+                            int(self._correct_strain and t == 0), strain, force, self._strain_bias],
+                    outputs=[self._peak_strain, self._peak_force, self._cost, self._predicted_strain], device=dev,
                 )  # fmt: skip
         wp.launch(
             K.importance_weights, dim=1,

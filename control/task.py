@@ -29,7 +29,7 @@ class CostWeights:
     terminal: float = 5.0e6
     control_rate: float = 1.0e4
     smoothness: float = 0.0
-    strain: float = 1.0e4
+    strain: float = 1.0e3
     force: float = 1.0e4
     hard_penalty: float = 1.0e6
 

@@ -1,0 +1,257 @@
+"""Scenario files: one TOML file describes one closed-loop run (scene, plant, predictor, grippers, targets).
+
+Validation refuses an unknown key, a wrong type or an out-of-range value with a message naming the key
+and what is allowed, and a target or gripper point far from the tissue with its distance. Lengths in
+the file are m, except keys ending in ``_mm``; ``Scenario`` holds SI values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+MAX_GRIPPER_DISTANCE = 0.01  # m: a gripper point further than this from the tissue surface is refused
+VARIANTS = ("improved", "plain")
+DEVICES = ("cpu", "cuda")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run; the message names the key and what is allowed."""
+
+
+# key -> (type, check, allowed text); ``None`` check means any value of the type
+_Spec = tuple[type | tuple[type, ...], Any, str]
+
+
+def _pos(x):
+    return x > 0
+
+
+def _nonneg(x):
+    return x >= 0
+
+
+_NUM = (int, float)
+SCHEMA: dict[str, dict[str, _Spec]] = {
+    "plant": {
+        "youngs_modulus": (_NUM, _pos, "a number > 0 (Pa)"),
+        "poisson_ratio": (_NUM, lambda x: 0 < x < 0.5, "a number in (0, 0.5)"),
+        "substeps": (int, lambda x: 1 <= x <= 100, "an integer in [1, 100]"),
+        "iterations": (int, lambda x: 1 <= x <= 200, "an integer in [1, 200]"),
+    },
+    "predictor": {
+        "stiffness_scale": (_NUM, lambda x: 0.05 <= x <= 20, "a number in [0.05, 20]"),
+        "substeps": (int, lambda x: 1 <= x <= 100, "an integer in [1, 100]"),
+        "iterations": (int, lambda x: 1 <= x <= 200, "an integer in [1, 200]"),
+    },
+    "controller": {
+        "variant": (str, lambda x: x in VARIANTS, f"one of {VARIANTS}"),
+        "rollouts": (int, lambda x: 2 <= x <= 100_000, "an integer in [2, 100000]"),
+        "horizon": (int, lambda x: 1 <= x <= 200, "an integer in [1, 200]"),
+        "dt": (_NUM, lambda x: 0 < x <= 1.0, "a number in (0, 1] (s)"),
+        "temperature": (_NUM, _pos, "a number > 0"),
+        "ess_fraction": (_NUM, lambda x: 0 < x <= 1, "a number in (0, 1]"),
+        "noise_std_mm": (_NUM, _nonneg, "a number >= 0 (mm)"),
+        "noise_beta": (_NUM, lambda x: 0 <= x < 1, "a number in [0, 1)"),
+        "rate_limit_mm": (_NUM, lambda x: 0 < x <= 50, "a number in (0, 50] (mm per control step)"),
+        "adaptive_temperature": (bool, None, "true or false"),
+        "zero_sample": (bool, None, "true or false"),
+    },
+    "cost": {
+        "tracking": (_NUM, _nonneg, "a number >= 0"),
+        "terminal": (_NUM, _nonneg, "a number >= 0"),
+        "control_rate": (_NUM, _nonneg, "a number >= 0"),
+        "smoothness": (_NUM, _nonneg, "a number >= 0"),
+        "strain": (_NUM, _nonneg, "a number >= 0"),
+        "force": (_NUM, _nonneg, "a number >= 0"),
+    },
+    "safety": {
+        "strain_limit": (_NUM, lambda x: 0 < x <= 5, "a number in (0, 5]"),
+        "force_limit_n": (_NUM, _pos, "a number > 0 (N)"),
+    },
+    "run": {
+        "tolerance_mm": (_NUM, lambda x: 0 < x <= 100, "a number in (0, 100] (mm)"),
+        "max_iterations": (int, lambda x: 1 <= x <= 100_000, "an integer in [1, 100000]"),
+        "seed": (int, lambda x: 0 <= x < 2**31, "an integer in [0, 2^31)"),
+        "device": (str, lambda x: x in DEVICES or x.startswith("cuda:"), f"one of {DEVICES} or 'cuda:N'"),
+    },
+}
+TOP_KEYS = ("scene", "description", *SCHEMA, "grippers", "targets")
+GRIPPER_KEYS = ("point",)
+TARGET_KEYS = ("point", "vertex", "goal", "goal_offset_mm")
+
+
+@dataclass
+class TargetSpec:
+    point: np.ndarray | None  # (3,) m, material point at rest
+    vertex: int | None  # display-surface vertex index
+    goal: np.ndarray | None  # (3,) m absolute
+    goal_offset: np.ndarray | None  # (3,) m relative to the point at rest
+
+
+@dataclass
+class Scenario:
+    """A validated scenario (SI units). Sections are plain dicts of the validated keys given in the file."""
+
+    scene: str
+    grippers: np.ndarray  # (G, 3) m, or (0, 3) for the scene's default grippers
+    targets: list[TargetSpec]
+    plant: dict = field(default_factory=dict)
+    predictor: dict = field(default_factory=dict)
+    controller: dict = field(default_factory=dict)
+    cost: dict = field(default_factory=dict)
+    safety: dict = field(default_factory=dict)
+    run: dict = field(default_factory=dict)
+    description: str = ""
+    path: str = ""
+
+    def with_overrides(self, **kw) -> Scenario:
+        """A copy with ``run``/``controller`` keys replaced (None values are ignored), validated."""
+        out = dataclasses.replace(self, controller=dict(self.controller), run=dict(self.run))
+        for key, value in kw.items():
+            if value is None:
+                continue
+            section = "run" if key in SCHEMA["run"] else "controller" if key in SCHEMA["controller"] else None
+            if section is None:
+                allowed = sorted({*SCHEMA["run"], *SCHEMA["controller"]})
+                raise ScenarioError(f"cannot override {key!r}: allowed are {allowed}")
+            getattr(out, section)[key] = _check(section, key, value)
+        return out
+
+    @property
+    def device(self) -> str:
+        return self.run.get("device", "cpu")
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+def _type_name(t) -> str:
+    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+    if isinstance(t, tuple):
+        return "a number"
+    return names.get(t, t.__name__)
+
+
+def _check(section: str, key: str, value):
+    types, ok, allowed = SCHEMA[section][key]
+    name = f"{section}.{key}"
+    is_bool = isinstance(value, bool)
+    type_ok = isinstance(value, types) and (not is_bool or types is bool)
+    if not type_ok:
+        raise ScenarioError(f"{name} must be {_type_name(types)}, got {value!r} ({type(value).__name__})")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ScenarioError(f"{name} = {value!r} is not allowed: must be {allowed}")
+    if ok is not None and not ok(value):
+        raise ScenarioError(f"{name} = {value!r} is out of range: must be {allowed}")
+    return value
+
+
+def _vector(value, name: str) -> np.ndarray:
+    if (
+        not isinstance(value, list)
+        or len(value) != 3
+        or not all(isinstance(v, _NUM) and not isinstance(v, bool) for v in value)
+    ):
+        raise ScenarioError(f"{name} must be a list of three numbers [x, y, z], got {value!r}")
+    arr = np.asarray(value, float)
+    if not np.all(np.isfinite(arr)):
+        raise ScenarioError(f"{name} must be finite, got {value!r}")
+    return arr
+
+
+def _table_list(data: dict, key: str) -> list[dict]:
+    items = data.get(key, [])
+    if not isinstance(items, list) or not all(isinstance(t, dict) for t in items):
+        raise ScenarioError(f"{key} must be an array of tables ([[{key}]] ...), got {type(items).__name__}")
+    return items
+
+
+def parse_scenario(data: dict, path: str = "") -> Scenario:
+    """Validate a scenario given as a dict (the parsed TOML)."""
+    unknown = [k for k in data if k not in TOP_KEYS]
+    if unknown:
+        raise ScenarioError(f"unknown key {unknown[0]!r} at the top level; allowed: {', '.join(TOP_KEYS)}")
+    scene = data.get("scene", "patch")
+    if not isinstance(scene, str) or not scene:
+        raise ScenarioError(f"scene must be a string ('patch', 'liver', 'triangulation' or a mesh path), got {scene!r}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise ScenarioError(f"description must be a string, got {description!r}")
+    sections = {}
+    for section, spec in SCHEMA.items():
+        table = data.get(section, {})
+        if not isinstance(table, dict):
+            raise ScenarioError(f"[{section}] must be a table, got {table!r}")
+        for key in table:
+            if key not in spec:
+                raise ScenarioError(f"unknown key {section}.{key!r}; allowed in [{section}]: {', '.join(spec)}")
+        sections[section] = {key: _check(section, key, value) for key, value in table.items()}
+    grippers = []
+    for i, g in enumerate(_table_list(data, "grippers")):
+        for key in g:
+            if key not in GRIPPER_KEYS:
+                raise ScenarioError(f"unknown key grippers[{i}].{key!r}; allowed: {', '.join(GRIPPER_KEYS)}")
+        if "point" not in g:
+            raise ScenarioError(f"grippers[{i}] needs point = [x, y, z] (m)")
+        grippers.append(_vector(g["point"], f"grippers[{i}].point"))
+    targets = []
+    raw_targets = _table_list(data, "targets")
+    if not raw_targets:
+        raise ScenarioError(
+            "a scenario needs at least one [[targets]] table with point or vertex, and goal or goal_offset_mm"
+        )
+    for i, t in enumerate(raw_targets):
+        for key in t:
+            if key not in TARGET_KEYS:
+                raise ScenarioError(f"unknown key targets[{i}].{key!r}; allowed: {', '.join(TARGET_KEYS)}")
+        if ("point" in t) == ("vertex" in t):
+            raise ScenarioError(f"targets[{i}] needs exactly one of point = [x, y, z] (m) or vertex = N")
+        if ("goal" in t) == ("goal_offset_mm" in t):
+            raise ScenarioError(
+                f"targets[{i}] needs exactly one of goal = [x, y, z] (m) or goal_offset_mm = [dx, dy, dz]"
+            )
+        vertex = t.get("vertex")
+        if vertex is not None and (not isinstance(vertex, int) or isinstance(vertex, bool) or vertex < 0):
+            raise ScenarioError(f"targets[{i}].vertex must be an integer >= 0, got {vertex!r}")
+        targets.append(TargetSpec(
+            point=_vector(t["point"], f"targets[{i}].point") if "point" in t else None,
+            vertex=vertex,
+            goal=_vector(t["goal"], f"targets[{i}].goal") if "goal" in t else None,
+            goal_offset=_vector(t["goal_offset_mm"], f"targets[{i}].goal_offset_mm") * 1e-3
+            if "goal_offset_mm" in t else None,
+        ))  # fmt: skip
+    return Scenario(scene=scene, grippers=np.array(grippers, float).reshape(-1, 3), targets=targets,
+                    description=description, path=path, **sections)  # fmt: skip
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file; a bare name (e.g. ``patch_1``) means a shipped scenario."""
+    p = Path(path)
+    if not p.exists() and not p.suffix and (SCENARIO_DIR / f"{p.name}.toml").exists():
+        p = SCENARIO_DIR / f"{p.name}.toml"
+    if not p.exists():
+        shipped = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
+        raise ScenarioError(f"scenario file {str(path)!r} does not exist (shipped scenarios: {shipped})")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{p}: not valid TOML: {e}") from None
+    return parse_scenario(data, str(p))
+
+
+def shipped_scenarios() -> list[Path]:
+    """The scenario files shipped with the package."""
+    return sorted(SCENARIO_DIR.glob("*.toml"))
