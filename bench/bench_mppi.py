@@ -74,7 +74,8 @@ class Row:
     barrier_phases: int  # fused schedule: block-wide phases per iteration (the critical path)
     first_s: float  # first iteration (module load / compile)
     capture_s: float  # graph capture, apart (nan without a graph)
-    median_s: float  # steady state, per iteration
+    median_s: float  # steady state, per iteration (wall clock)
+    median_cpu_s: float  # the same iterations' process CPU time (on a shared CPU: the time without contention)
     p10_s: float
     p90_s: float
     reps: int
@@ -202,12 +203,18 @@ def configure(solver, label: str) -> None:
     solver.schedule, solver.fused_shared, solver.fused_fast_math, solver.fused_block_dim = parse_schedule(label)
 
 
+_CPU_TIMES: list[float] = []  # process CPU time of the last _times() call, s per rep
+
+
 def _times(fn, reps: int) -> list[float]:
+    """Wall time of each of ``reps`` calls (and their process CPU time into _CPU_TIMES)."""
     out = []
+    _CPU_TIMES.clear()
     for _ in range(reps):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         out.append(time.perf_counter() - t0)
+        _CPU_TIMES.append(time.process_time() - c0)
     return out
 
 
@@ -296,7 +303,8 @@ def _row(scene, mode, device, schedule, graph, model, M, settings, t_first, capt
         horizon=settings["horizon"], substeps=settings["substeps"], iterations=settings["iterations"],
         nodes=model.num_nodes, tets=model.num_tets,
         barrier_phases=phases_per_iteration(model, settings["horizon"], settings["substeps"], settings["iterations"]),
-        first_s=t_first, capture_s=capture, median_s=med, p10_s=float(np.percentile(times, 10)),
+        first_s=t_first, capture_s=capture, median_s=med, median_cpu_s=statistics.median(_CPU_TIMES),
+        p10_s=float(np.percentile(times, 10)),
         p90_s=float(np.percentile(times, 90)), reps=len(times), tet_projections=proj, gflop=gflop,
         achieved_tflops=tflops, fraction_of_fp32=tflops / peak if peak == peak else float("nan"),
         bound_s=gflop / (peak * 1e3) if peak == peak else float("nan"),
@@ -360,17 +368,18 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
     return rows
 
 
-HEADER = ("scene", "mode", "sched", "graph", "M", "first s", "capture ms", "ms/iter", "p10-p90 ms",
+HEADER = ("scene", "mode", "sched", "graph", "M", "first s", "capture ms", "ms/iter", "p10-p90 ms", "cpu ms/iter",
           "M tet proj/s", "TFLOP/s", "% FP32", "floor ms")  # fmt: skip
 
 
 def _cells(r: Row) -> list[str]:
     if r.error:
-        return [r.scene, r.mode, r.schedule, "-", str(r.rollouts), "FAILED", r.error[:60], "", "", "", "", "", ""]
+        return [r.scene, r.mode, r.schedule, "-", str(r.rollouts), "FAILED", r.error[:60], *([""] * 7)]
     ms = r.median_s * 1e3
     return [r.scene, r.mode, r.schedule, "yes" if r.graph else "no", str(r.rollouts), f"{r.first_s:.2f}",
             "-" if r.capture_s != r.capture_s else f"{r.capture_s * 1e3:.1f}", f"{ms:.3f}" if ms < 10 else f"{ms:.1f}",
-            f"{r.p10_s * 1e3:.3g}-{r.p90_s * 1e3:.3g}", f"{r.tet_projections / r.median_s * 1e-6:.4g}",
+            f"{r.p10_s * 1e3:.3g}-{r.p90_s * 1e3:.3g}", f"{r.median_cpu_s * 1e3:.4g}",
+            f"{r.tet_projections / r.median_s * 1e-6:.4g}",
             f"{r.achieved_tflops:.3f}", "-" if r.fraction_of_fp32 != r.fraction_of_fp32 else
             f"{100 * r.fraction_of_fp32:.1f}", "-" if r.bound_s != r.bound_s else f"{r.bound_s * 1e3:.3f}"]  # fmt: skip
 
