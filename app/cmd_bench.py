@@ -28,7 +28,7 @@ def bench_cmd(
     Args:
         device: cpu or cuda (cuda:0, ...).
         scenes: scenes to time (patch, liver, triangulation).
-        rollouts: values of M (default 1 300 500 700 1000 4096 on CUDA, 8 32 on CPU).
+        rollouts: values of M (default 2 300 500 700 1000 4096 on CUDA, 8 32 on CPU).
         schedules: solver schedules: serial, parallel, fused, fused_shared; a fused one may end in ':B'
             (B threads per world). Default parallel, fused and fused_shared on CUDA, serial on CPU.
         modes: mppi (whole iterations) and/or sim (the predictor alone).

@@ -54,7 +54,7 @@ BYTES_PER_TET_PROJECTION = 196
 DATASHEET = {"H200": (66.9, 4.8), "H100 PCIe": (51.2, 2.0), "H100": (66.9, 3.35)}
 
 SCHEDULES = ("serial", "parallel", "fused", "fused_shared", "fused_fast", "fused_shared_fast")
-DEFAULT_ROLLOUTS_CUDA = (1, 300, 500, 700, 1000, 4096)
+DEFAULT_ROLLOUTS_CUDA = (2, 300, 500, 700, 1000, 4096)  # M = 2: the latency floor (MPPI needs M >= 2)
 DEFAULT_ROLLOUTS_CPU = (8, 32)
 
 

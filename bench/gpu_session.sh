@@ -11,7 +11,7 @@
 # failing step is reported and the next one still runs):
 #   0. wheels from .whl into /tmp/site (trimesh, meshio, tyro + its needs), environment report
 #   1. pytest tests/test_gpu_path.py on CUDA (fused == parallel, graph replay, both fused variants)
-#   2. bench/bench_mppi.py --device cuda (patch + liver; M = 1 300 500 700 1000 4096; schedules parallel,
+#   2. bench/bench_mppi.py --device cuda (patch + liver; M = 2 300 500 700 1000 4096; schedules parallel,
 #      fused, fused_shared, fused_shared_fast, fused_shared:64, one process each, merged)
 #   3. tissue-mppi experiment --device cuda (patch + liver), through app.cmd_experiment directly
 #      (app.cli would import the web app and viser, which the GPU machine lacks)
@@ -90,7 +90,7 @@ if [[ $TINY == 1 ]]; then
 else
   # schedule|modes: the predictor-only rows ("sim") for the baseline and the expected best only
   MPPI_RUNS=("parallel|mppi sim" "fused|mppi" "fused_shared|mppi sim" "fused_shared_fast|mppi" "fused_shared:64|mppi")
-  MPPI_ARGS=(--rollouts 1 300 500 700 1000 4096 --reps 30)
+  MPPI_ARGS=(--rollouts 2 300 500 700 1000 4096 --reps 30)
   SIM_ARGS=(--worlds 1,300,700,4096 --min-time 0.3 --schedule parallel,fused)
   # only the CUDA tests: the kit's warp has no CPU compiler (warp-clang) on the GPU machine
   PYTEST_ARGS=(tests/test_gpu_path.py -k on_cuda)
