@@ -110,7 +110,7 @@ class App:
         a, b = self._from, self._to
         if a is b or a.surface.shape != b.surface.shape or a.targets.shape != b.targets.shape:
             return b
-        s = min(1.0, (now - self._t_from) / self._interval)
+        s = min(1.0, (now - self._t_from) / (1.25 * self._interval))  # a little slower: rarely stalls
         mix = lambda x, y: x + s * (y - x)
         return dataclasses.replace(b, surface=mix(a.surface, b.surface), targets=mix(a.targets, b.targets),
                                    grippers=mix(a.grippers, b.grippers))  # fmt: skip

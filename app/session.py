@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import os
 import threading
 import time
 import traceback
@@ -30,6 +31,7 @@ from app.backend import SimPlant
 MODES = ("idle", "teleop", "autonomy")
 HISTORY_LEN = 1200  # samples kept for the plots (bounded: memory stays flat)
 HISTORY_PERIOD = 0.1  # s between history samples outside autonomy
+LOOP_NICE = 4  # the loop thread runs this much nicer than the render / websocket threads
 
 
 @dataclass
@@ -308,6 +310,12 @@ class Session:
             self._thread = None
 
     def _run(self) -> None:
+        if hasattr(os, "setpriority"):  # the display threads win a contended CPU (Linux: per-thread nice)
+            try:
+                tid = threading.get_native_id()
+                os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + LOOP_NICE)
+            except OSError:
+                pass
         while not self._stop.is_set():
             t0 = time.perf_counter()
             self.step_once()
@@ -370,6 +378,7 @@ class Session:
             self._hist: collections.deque = collections.deque(maxlen=HISTORY_LEN)
             self._iter_ms = 0.0
             self._hz = 0.0
+            self._period = 0.0
             self._last_step_end = None
             self._scene_version += 1
 
@@ -469,9 +478,10 @@ class Session:
             targets = list(self._targets)
         y, err = self._errors(pos, targets)
         now = time.perf_counter()
-        if self._last_step_end is not None:
-            dt_wall = now - self._last_step_end
-            self._hz = 0.8 * self._hz + 0.2 / max(dt_wall, 1e-6) if self._hz else 1.0 / max(dt_wall, 1e-6)
+        if self._last_step_end is not None:  # control rate: 1 / moving average of the loop period
+            dt_wall = max(now - self._last_step_end, 1e-6)
+            self._period = 0.7 * self._period + 0.3 * dt_wall if self._period else dt_wall
+            self._hz = 1.0 / self._period
         self._last_step_end = now
         self._time += self.plant.dt
         if self._mode == "autonomy" or self._time - self._last_hist >= HISTORY_PERIOD:

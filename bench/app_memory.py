@@ -43,7 +43,7 @@ def main() -> None:
     sc = s.scene
     # one target on the top of the tissue, away from the clamps, with its goal 15 mm away
     V = sc.surface_vertices
-    top = np.where(V[:, 2] > np.percentile(V[:, 2], 80))[0]
+    top = np.where(V[:, 2] >= np.percentile(V[:, 2], 80))[0]
     centre = V.mean(axis=0)
     free = [v for v in top[np.argsort(np.linalg.norm(V[top, :2] - centre[:2], axis=1))] if not s._vertex_clamped[v]]
     ok, msg = s.add_target_vertex(int(free[0]))

@@ -1,0 +1,88 @@
+"""Mesh frames per second that reach a client of the web app while autonomy runs (issue 5: >= 15).
+
+Runs the real server in this process (``app.serve.make_app``: session thread running MPPI, render
+loop at 20 fps) and connects a plain websocket client (viser protocol, no rendering) that counts
+the websocket frames carrying a ``/tissue`` vertex update. Warm-up (kernel load, first iterations)
+is excluded. Prints one row per scene.
+
+    python bench/app_fps.py --scenes patch liver --seconds 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import threading
+import time
+
+import numpy as np
+
+
+def count_mesh_frames(port: int, seconds: float, out: dict) -> None:
+    import viser
+    import websockets
+
+    async def run() -> None:
+        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+                                      max_size=None) as ws:  # fmt: skip
+            t_end = time.perf_counter() + seconds
+            n = total = 0
+            while (left := t_end - time.perf_counter()) > 0:
+                try:
+                    msg = await asyncio.wait_for(ws.recv(), timeout=left)
+                except asyncio.TimeoutError:
+                    break
+                total += 1
+                if isinstance(msg, bytes) and b"/tissue" in msg and b"vertices" in msg:
+                    n += 1
+            out["mesh_frames"], out["frames"] = n, total
+
+    asyncio.run(run())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", nargs="+", default=["patch", "liver"])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--warmup", type=float, default=8.0)
+    args = ap.parse_args()
+
+    from app.serve import make_app
+
+    rows = []
+    for name in args.scenes:
+        app = make_app(name, device="cpu", port=8170)
+        s = app.session
+        s.step_once()
+        V = s.scene.surface_vertices
+        top = np.where(V[:, 2] >= np.percentile(V[:, 2], 80))[0]
+        free = [v for v in top[np.argsort(np.linalg.norm(V[top, :2] - V[:, :2].mean(axis=0), axis=1))]
+                if not s._vertex_clamped[v]]  # fmt: skip
+        s.add_target_vertex(int(free[0]))
+        s.set_goal(0, V[free[0]] + [0.012, 0.0, 0.0])
+        s.update_settings(max_iterations=100000)
+        s.start()
+        s.start_autonomy()
+        render = threading.Thread(target=app.run, args=(args.warmup + args.seconds + 1.0,))
+        render.start()
+        time.sleep(args.warmup)
+        it0 = s.snapshot.iteration
+        result: dict = {}
+        client = threading.Thread(target=count_mesh_frames, args=(app.server.get_port(), args.seconds, result))
+        t0 = time.perf_counter()
+        client.start()
+        client.join()
+        el = time.perf_counter() - t0
+        iters = s.snapshot.iteration - it0
+        render.join()
+        s.close()
+        app.server.stop()
+        rows.append((name, result.get("mesh_frames", 0) / el, result.get("frames", 0) / el, iters / el,
+                     s.snapshot.ms_per_iteration))  # fmt: skip
+    print(f"\n{'scene':<14} {'mesh frames/s':>14} {'ws frames/s':>12} {'MPPI it/s':>10} {'ms/iteration':>13}")
+    for r in rows:
+        print(f"{r[0]:<14} {r[1]:14.1f} {r[2]:12.1f} {r[3]:10.2f} {r[4]:13.0f}")
+
+
+if __name__ == "__main__":
+    main()

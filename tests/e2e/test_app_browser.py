@@ -1,0 +1,109 @@
+"""End to end in a real headless Chromium: open the app, wait for the tissue mesh, click the tissue to
+pick a target, drag its goal, start autonomy and see the reported error fall; save a screenshot."""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "screenshot.png"
+
+# world point(s) of a scene node -> CSS pixel positions on the page (through the node's world matrix, which
+# includes viser's z-up rotation, and the live three.js camera)
+PROJECT = """
+([name, pts]) => {
+  const m = window.__viserMutable; const obj = m.nodeRefFromName[name]; const cam = m.camera;
+  obj.updateMatrixWorld(true); cam.updateMatrixWorld(true);
+  const r = document.querySelector('canvas').getBoundingClientRect();
+  const mul = (e, v) => [0, 1, 2, 3].map(i => e[i] * v[0] + e[4 + i] * v[1] + e[8 + i] * v[2] + e[12 + i] * v[3]);
+  return pts.map(p => {
+    let v = mul(obj.matrixWorld.elements, [p[0], p[1], p[2], 1]);
+    v = mul(cam.projectionMatrix.elements, mul(cam.matrixWorldInverse.elements, v));
+    return [r.left + (v[0] / v[3] + 1) / 2 * r.width, r.top + (1 - v[1] / v[3]) / 2 * r.height];
+  });
+}
+"""
+HAS_NODE = "(name) => !!(window.__viserMutable && window.__viserMutable.nodeRefFromName[name])"
+# count distinct tissue geometries / vertex uploads seen by the browser over `ms`
+COUNT_MESH_UPDATES = """
+(ms) => new Promise(resolve => {
+  const m = window.__viserMutable; let last = null, n = 0; const t0 = performance.now();
+  const tick = () => {
+    const obj = m.nodeRefFromName['/tissue']; let g = null;
+    if (obj) obj.traverse(c => { if (c.isMesh && !g) g = c.geometry; });
+    const key = g ? g.uuid + ':' + g.attributes.position.version : null;
+    if (key !== last) { n++; last = key; }
+    if (performance.now() - t0 < ms) requestAnimationFrame(tick); else resolve(n / (ms / 1000));
+  };
+  tick();
+})
+"""
+
+
+def _errors(page) -> list[float]:
+    m = re.search(r"error \(mm\): ([0-9., -]+)", page.inner_text("body"))
+    return [float(x) for x in m.group(1).split(",") if x.strip() not in ("", "-")] if m else []
+
+
+def _close_notifications(page) -> None:
+    page.evaluate("""() => document.querySelectorAll('.mantine-Notification-root button, '
+                  + '[class*="Notification"] button').forEach(b => b.click())""")
+
+
+def test_pick_drag_autonomy_error_falls(page, ws_frames):
+    from sim.scenes import make_scene
+
+    page.wait_for_function(HAS_NODE, arg="/tissue", timeout=60_000)
+    page.wait_for_timeout(1500)
+    V = make_scene("patch").surface_vertices
+    top = np.where(V[:, 2] > V[:, 2].max() - 1e-9)[0]
+    v = int(top[np.argmin(np.linalg.norm(V[top, :2] - [0.035, 0.0], axis=1))])
+
+    # click the tissue over vertex v: a target appears with its goal marker
+    (x, y), = page.evaluate(PROJECT, ["/tissue", [V[v].tolist()]])
+    page.mouse.click(x, y)
+    page.wait_for_function(HAS_NODE, arg="/goals/0", timeout=20_000)
+    page.wait_for_function("() => /error \\(mm\\): [0-9]/.test(document.body.innerText)", timeout=20_000)
+    assert _errors(page)[0] < 1.0  # the goal starts at the target
+
+    # drag the goal's +x arrow about 8 mm (the gizmo's scale is 0.1 x the tissue's size)
+    scale = 0.1 * float(np.ptp(V, axis=0).max())
+    (ax, ay), (bx, by) = page.evaluate(PROJECT, ["/goals/0", [[0.55 * scale, 0, 0], [0.55 * scale + 0.008, 0, 0]]])
+    page.mouse.move(ax, ay)
+    page.mouse.down()
+    for i in range(1, 11):
+        page.mouse.move(ax + (bx - ax) * i / 10, ay + (by - ay) * i / 10)
+        page.wait_for_timeout(40)
+    page.mouse.up()
+    page.wait_for_function("() => { const m = /error \\(mm\\): ([0-9.]+)/.exec(document.body.innerText);"
+                           " return m && parseFloat(m[1]) > 4.0; }", timeout=20_000)  # fmt: skip
+    start_error = _errors(page)[0]
+
+    # hand over to MPPI; the reported error must fall
+    page.get_by_role("button", name="Start autonomy").click()
+    page.wait_for_function("() => /autonomy/.test(document.body.innerText)", timeout=20_000)
+    n0, t_ws = len(ws_frames), time.time()
+    rendered = page.evaluate(COUNT_MESH_UPDATES, 4000)
+    ws_rate = (len(ws_frames) - n0) / (time.time() - t_ws)
+    print(f"\nwhile autonomy ran: {ws_rate:.1f} websocket frames/s reached the page; the page drew {rendered:.1f} "
+          f"distinct tissue meshes/s (headless SwiftShader)")
+    best, t0 = start_error, time.time()
+    while time.time() - t0 < 75 and best > 0.5 * start_error:
+        page.wait_for_timeout(1000)
+        errs = _errors(page)
+        if errs:
+            best = min(best, errs[0])
+        if "converged" in page.inner_text("body"):
+            break
+    _close_notifications(page)
+    page.wait_for_timeout(500)
+    SCREENSHOT.parent.mkdir(exist_ok=True)
+    page.screenshot(path=str(SCREENSHOT))
+    print(f"error {start_error:.1f} mm -> {best:.1f} mm in {time.time() - t0:.0f} s; screenshot {SCREENSHOT}")
+    assert best <= 0.5 * start_error, f"error did not fall: {start_error:.1f} mm -> best {best:.1f} mm"
