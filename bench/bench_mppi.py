@@ -84,6 +84,7 @@ class Row:
     achieved_tflops: float
     fraction_of_fp32: float  # achieved / the card's FP32 limit (measured if available)
     bound_s: float  # the arithmetic floor: counted FLOPs over the FP32 limit
+    fraction_of_bandwidth: float = float("nan")  # projections x BYTES_PER_TET_PROJECTION / time / DRAM bandwidth
     error: str = ""
 
 
@@ -297,7 +298,8 @@ def _row(scene, mode, device, schedule, graph, model, M, settings, t_first, capt
     proj, gflop = _work(model, M, settings)
     med = statistics.median(times)
     tflops = gflop / med * 1e-3
-    peak = _LIMITS.get("fp32_tflops", float("nan"))
+    nan = float("nan")
+    peak = _LIMITS.get("fp32_tflops", nan)
     return Row(
         scene=scene, mode=mode, device=card_name(device), schedule=schedule, graph=bool(graph), rollouts=M,
         horizon=settings["horizon"], substeps=settings["substeps"], iterations=settings["iterations"],
@@ -308,6 +310,7 @@ def _row(scene, mode, device, schedule, graph, model, M, settings, t_first, capt
         p90_s=float(np.percentile(times, 90)), reps=len(times), tet_projections=proj, gflop=gflop,
         achieved_tflops=tflops, fraction_of_fp32=tflops / peak if peak == peak else float("nan"),
         bound_s=gflop / (peak * 1e3) if peak == peak else float("nan"),
+        fraction_of_bandwidth=proj * BYTES_PER_TET_PROJECTION / med / (_LIMITS.get("bandwidth_tbs", nan) * 1e12),
     )  # fmt: skip
 
 
@@ -369,19 +372,24 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
 
 
 HEADER = ("scene", "mode", "sched", "graph", "M", "first s", "capture ms", "ms/iter", "p10-p90 ms", "cpu ms/iter",
-          "M tet proj/s", "TFLOP/s", "% FP32", "floor ms")  # fmt: skip
+          "M tet proj/s", "TFLOP/s", "% FP32", "% DRAM", "floor ms")  # fmt: skip
 
 
 def _cells(r: Row) -> list[str]:
     if r.error:
-        return [r.scene, r.mode, r.schedule, "-", str(r.rollouts), "FAILED", r.error[:60], *([""] * 7)]
+        return [r.scene, r.mode, r.schedule, "-", str(r.rollouts), "FAILED", r.error[:60], *([""] * 8)]
     ms = r.median_s * 1e3
     return [r.scene, r.mode, r.schedule, "yes" if r.graph else "no", str(r.rollouts), f"{r.first_s:.2f}",
             "-" if r.capture_s != r.capture_s else f"{r.capture_s * 1e3:.1f}", f"{ms:.3f}" if ms < 10 else f"{ms:.1f}",
             f"{r.p10_s * 1e3:.3g}-{r.p90_s * 1e3:.3g}", f"{r.median_cpu_s * 1e3:.4g}",
             f"{r.tet_projections / r.median_s * 1e-6:.4g}",
             f"{r.achieved_tflops:.3f}", "-" if r.fraction_of_fp32 != r.fraction_of_fp32 else
-            f"{100 * r.fraction_of_fp32:.1f}", "-" if r.bound_s != r.bound_s else f"{r.bound_s * 1e3:.3f}"]  # fmt: skip
+            f"{100 * r.fraction_of_fp32:.1f}", _pct(r.fraction_of_bandwidth),
+            "-" if r.bound_s != r.bound_s else f"{r.bound_s * 1e3:.3f}"]  # fmt: skip
+
+
+def _pct(x: float) -> str:
+    return "-" if x != x else f"{100 * x:.1f}"
 
 
 def _line(r: Row) -> str:
@@ -430,7 +438,9 @@ def describe(rows: list[Row], settings: dict, limits: dict | None = None) -> str
             f"dt {settings['dt']} s. FP32 limit {lim.get('fp32_tflops', float('nan')):.1f} TFLOP/s, copy bandwidth "
             f"{lim.get('bandwidth_tbs', float('nan')):.2f} TB/s ({lim.get('limits_source', '?')}). Work counted: "
             f"{FLOP_PER_TET_PROJECTION} FLOP per tet projection, {FLOP_PER_TET_DIAGNOSTIC} per diagnostic; "
-            f"'floor' = counted FLOPs / FP32 limit.")  # fmt: skip
+            f"'floor' = counted FLOPs / FP32 limit (the arithmetic bound). '% DRAM' = projections x "
+            f"{BYTES_PER_TET_PROJECTION} B (every operand from memory) / time / copy bandwidth: the state of M <= 1000 "
+            f"worlds fits in L2, so the memory bound does not apply there.")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
