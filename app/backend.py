@@ -112,19 +112,21 @@ def default_settings(device: str):
                     rate_limit_mm=c.rate_limit * 1e3, seed=c.seed)  # fmt: skip
 
 
-def make_plant(scene: sim.Scene, device: str, youngs_modulus: float | None):
-    """``control.Plant`` (settled under gravity) when available, else ``SimPlant``."""
+def make_plant(scene: sim.Scene, device: str, youngs_modulus: float | None, **kw):
+    """``control.Plant`` (settled under gravity) when available, else ``SimPlant``; ``kw``: dt, substeps, ..."""
     if control_available():
         from control.plant import Plant
 
-        return Plant(scene, device=device, youngs_modulus=youngs_modulus)
-    return SimPlant(scene, device=device, youngs_modulus=youngs_modulus)
+        return Plant(scene, device=device, youngs_modulus=youngs_modulus, **kw)
+    return SimPlant(scene, device=device, youngs_modulus=youngs_modulus, **{k: v for k, v in kw.items() if k == "dt"})
 
 
 class _MPPIController:
     """``control.MPPI`` behind the session's controller interface (command(plant), set_goals, reset)."""
 
-    def __init__(self, scene: sim.Scene, plant, targets: list, settings) -> None:
+    def __init__(self, scene: sim.Scene, plant, targets: list, settings, base_config=None, task_kw=None) -> None:
+        import dataclasses
+
         from control.mppi import MPPI, MPPIConfig
         from control.task import Task
 
@@ -132,11 +134,11 @@ class _MPPIController:
         scene = scene.with_material(youngs_modulus=e_plant)  # predictor E = mismatch x plant E
         task = Task(point_tet=[t.tet for t in targets], point_weights=np.stack([t.weights for t in targets]),
                     goals=np.stack([t.goal for t in targets]), rest_points=np.stack([t.rest for t in targets]),
-                    tolerance=settings.tolerance_mm * 1e-3)  # fmt: skip
+                    tolerance=settings.tolerance_mm * 1e-3, **(task_kw or {}))  # fmt: skip
         adaptive = settings.temperature <= 0.0
-        base = MPPIConfig.for_device(plant.device)
-        config = MPPIConfig.for_device(
-            plant.device, rollouts=int(max(2, settings.rollouts)), horizon=int(settings.horizon),
+        base = base_config or MPPIConfig.for_device(plant.device)
+        config = dataclasses.replace(
+            base, rollouts=int(max(2, settings.rollouts)), horizon=int(settings.horizon),
             dt=plant.dt, temperature=settings.temperature if not adaptive else base.temperature,
             adaptive_temperature=adaptive, noise_std=settings.noise_mm * 1e-3,
             rate_limit=settings.rate_limit_mm * 1e-3, stiffness_scale=settings.mismatch, seed=int(settings.seed),
@@ -153,8 +155,12 @@ class _MPPIController:
         self.mppi.reset()
 
 
-def make_controller(scene: sim.Scene, plant, targets: list, settings):
-    """The MPPI controller for the session's targets (raises if ``control`` is missing)."""
+def make_controller(scene: sim.Scene, plant, targets: list, settings, base_config=None, task_kw=None):
+    """The MPPI controller for the session's targets (raises if ``control`` is missing).
+
+    ``base_config`` (MPPIConfig) and ``task_kw`` (Task limits and cost weights) come from a scenario;
+    the panel's settings replace the fields it shows.
+    """
     if not control_available():
         raise RuntimeError("the control package (MPPI) is not available")
-    return _MPPIController(scene, plant, targets, settings)
+    return _MPPIController(scene, plant, targets, settings, base_config, task_kw)

@@ -170,16 +170,19 @@ def make_app(scene: str = "liver", *, device: str | None = None, host: str = "12
     dev = device or sim.default_device()
     settings = backend.default_settings(dev)
     factory = backend.make_controller if backend.control_available() else None
+    plant_factory = backend.make_plant
     initial_targets: list = []
     if scenario is not None:
         from app.scenario_adapter import load_for_app
 
-        scene, settings, initial_targets, dev = load_for_app(scenario, settings, device)
+        sc = load_for_app(scenario, settings, device)
+        scene, settings, initial_targets, dev = sc.scene, sc.settings, sc.targets, sc.device
+        factory, plant_factory = sc.controller_factory, sc.plant_factory
     if isinstance(scene, str) and scene not in SCENES and not Path(scene).suffix:
         raise SystemExit(f"error: --scene {scene!r} is not one of {SCENES} nor a mesh path (.obj/.stl/.ply/.msh/.vtk)")
     try:
         session = Session(scene, device=dev, settings=settings, controller_factory=factory,
-                          plant_factory=backend.make_plant, realtime=realtime)  # fmt: skip
+                          plant_factory=plant_factory, realtime=realtime)  # fmt: skip
     except (ValueError, OSError) as e:
         raise SystemExit(f"error: cannot load scene {scene!r}: {e}") from None
     for point, goal in initial_targets:

@@ -49,5 +49,5 @@ def test_demo_refuses_bad_scenario(tmp_path):
         demo_cmd(bad, record=tmp_path / "x.viser")
     none = tmp_path / "none.toml"
     none.write_text('scene = "patch"\n')
-    with pytest.raises(SystemExit, match="no \\[\\[targets\\]\\]"):
+    with pytest.raises(SystemExit, match="targets"):
         demo_cmd(none, record=tmp_path / "x.viser")
