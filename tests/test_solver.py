@@ -1,0 +1,60 @@
+"""Solver determinism and method agreement on CPU (newton's determinism-test style)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.scenes import make_scene
+from sim.solver import XPBDSolver
+from sim.types import make_control, make_state
+
+
+def _roll(method: str, schedule: str | None, steps: int = 5):
+    """Three patch worlds pulled in different directions; returns positions, velocities, strain, force."""
+    model = make_scene("patch").build()
+    solver = XPBDSolver(model, substeps=4, iterations=3, method=method, relaxation=1.5 if method == "jacobi" else 1.0,
+                        schedule=schedule)  # fmt: skip
+    state = make_state(model, 3)
+    control = make_control(model, 3)
+    targets = control.gripper_targets.numpy() + np.array([[[3e-3, 0, 0]], [[0, 4e-3, 0]], [[-2e-3, 2e-3, 1e-3]]])
+    control.gripper_targets.assign(targets.astype(np.float32))
+    for _ in range(steps):
+        solver.step(state, state, control, 0.01)
+    strain, force = solver.compute_diagnostics(state)
+    return state.positions.numpy(), state.velocities.numpy(), strain.numpy(), force.numpy()
+
+
+@pytest.mark.parametrize("method, schedule", [("gauss_seidel", "serial"), ("gauss_seidel", "parallel"),
+                                              ("jacobi", "parallel")])  # fmt: skip
+def test_same_inputs_give_bitwise_same_outputs(method, schedule):
+    a = _roll(method, schedule)
+    b = _roll(method, schedule)  # a second, separate model + solver + state
+    for x, y in zip(a, b, strict=True):
+        assert np.all(np.isfinite(x))
+        np.testing.assert_array_equal(x, y)
+
+
+def test_serial_and_parallel_gauss_seidel_agree():
+    # the serial kernel sweeps tets in colour order, so it computes what the per-colour launches compute
+    a = _roll("gauss_seidel", "serial")
+    b = _roll("gauss_seidel", "parallel")
+    np.testing.assert_allclose(a[0], b[0], atol=1e-7)
+
+
+def test_worlds_are_independent():
+    # world 1 alone must not depend on what the other worlds do
+    model = make_scene("patch").build()
+    solver = XPBDSolver(model, substeps=4, iterations=3)
+    runs = []
+    for other in (1e-3, -3e-3):
+        state = make_state(model, 2)
+        control = make_control(model, 2)
+        t = control.gripper_targets.numpy()
+        t[0, 0, 0] += other
+        t[1, 0, 1] += 2e-3
+        control.gripper_targets.assign(t)
+        for _ in range(3):
+            solver.step(state, state, control, 0.01)
+        runs.append(state.positions.numpy()[1])
+    np.testing.assert_array_equal(runs[0], runs[1])
