@@ -1,11 +1,12 @@
 """Fused XPBD control step: one launch per control step, one thread block per world.
 
 The ``"parallel"`` schedule of :class:`sim.solver.XPBDSolver` launches one kernel per colour, per
-sweep, per substep: for the liver (30 tet colours, 9 attachment colours) with 10 substeps and 2
-iterations that is about 830 launches per control step, and at a few hundred worlds the GPU spends
-its time on launch gaps. ``"fused"`` runs the whole control step in ONE launch: block ``w`` owns
-world ``w``; its threads split each colour's elements between them (a colour's elements share no
-node, so they do not race), and a block-wide barrier separates colours. The element operations are
+sweep, per substep: for the liver (31 tet colours, 14 attachment colours) with the predictor's 2
+substeps of 2 iterations that is about 190 launches per control step (about 950 with 10 substeps),
+and at a few hundred worlds the GPU spends its time on launch gaps. ``"fused"`` runs the whole
+control step in ONE launch: block ``w`` owns world ``w``; its threads split each colour's elements
+between them (a colour's elements share no node, so they do not race), and a block-wide barrier
+separates colours. The element operations are
 the very ``@wp.func`` functions of ``sim/kernels.py``, in the same colour order, so the result is
 the serial / parallel Gauss-Seidel result to rounding (bit-identical on CPU).
 
