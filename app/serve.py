@@ -10,6 +10,7 @@ than a frame.
 from __future__ import annotations
 
 import dataclasses
+import signal
 import socket
 import time
 from pathlib import Path
@@ -225,6 +226,14 @@ def serve(
           f"({'GPU' if session.device.startswith('cuda') else 'CPU'})", flush=True)  # fmt: skip
     print(f"tissue-mppi: open http://{shown_host}:{srv.get_port()}", flush=True)
     session.start()
+
+    def _terminate(*_):  # SIGTERM ends like Ctrl-C: the recording is still written
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread
+        pass
     try:
         app.run(duration_s)
     except KeyboardInterrupt:

@@ -71,3 +71,28 @@ def test_heatmap_and_plots_and_recording(app, tmp_path):
     app._last_panel = 0.0
     app.frame()
     assert app.panel.err_plot is not None and "iteration" in app.panel.status.content
+
+
+def test_cli_without_subcommand_serves_prints_url_and_records(tmp_path):
+    """``tissue-mppi --scene patch ...`` (no subcommand = serve): prints device and URL; --record writes a file."""
+    import socket
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from app.demo import decode_recording
+
+    with socket.socket() as sock:  # a busy port: the server must take the next free one
+        sock.bind(("127.0.0.1", 0))
+        sock.listen()
+        busy = sock.getsockname()[1]
+        rec = tmp_path / "serve.viser"
+        out = subprocess.run([sys.executable, "-m", "app.cli", "--scene", "patch", "--port", str(busy),
+                              "--duration-s", "3", "--record", str(rec)], cwd=Path(__file__).resolve().parents[1],
+                             capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "device cpu" in out.stdout
+    url = [line for line in out.stdout.splitlines() if "open http://localhost:" in line]
+    assert url and not url[0].endswith(f":{busy}")
+    meta = decode_recording(rec.read_bytes())
+    assert meta["durationSeconds"] > 1.0 and any(m.get("name") == "/tissue" for _, m in meta["messages"])

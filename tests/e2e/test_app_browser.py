@@ -3,6 +3,7 @@ pick a target, drag its goal, start autonomy and see the reported error fall; sa
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from pathlib import Path
@@ -12,7 +13,8 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "screenshot.png"
+# where the screenshot goes: $TISSUE_MPPI_SCREENSHOT (e.g. docs/screenshot.png to refresh README's), else tmp
+SCREENSHOT_ENV = "TISSUE_MPPI_SCREENSHOT"
 
 # world point(s) of a scene node -> CSS pixel positions on the page (through the node's world matrix, which
 # includes viser's z-up rotation, and the live three.js camera)
@@ -56,7 +58,7 @@ def _close_notifications(page) -> None:
                   + '[class*="Notification"] button').forEach(b => b.click())""")
 
 
-def test_pick_drag_autonomy_error_falls(page, ws_frames):
+def test_pick_drag_autonomy_error_falls(page, ws_frames, browser, server_url, tmp_path):
     from sim.scenes import make_scene
 
     page.wait_for_function(HAS_NODE, arg="/tissue", timeout=60_000)
@@ -71,6 +73,12 @@ def test_pick_drag_autonomy_error_falls(page, ws_frames):
     page.wait_for_function(HAS_NODE, arg="/goals/0", timeout=20_000)
     page.wait_for_function("() => /error \\(mm\\): [0-9]/.test(document.body.innerText)", timeout=20_000)
     assert _errors(page)[0] < 1.0  # the goal starts at the target
+
+    # a second tab sees the same session: the target picked in the first one is there
+    other = browser.new_page(viewport={"width": 800, "height": 600})
+    other.goto(server_url)
+    other.wait_for_function(HAS_NODE, arg="/goals/0", timeout=30_000)
+    other.close()
 
     # drag the goal's +x arrow about 8 mm (the gizmo's scale is 0.1 x the tissue's size)
     scale = 0.1 * float(np.ptp(V, axis=0).max())
@@ -103,7 +111,8 @@ def test_pick_drag_autonomy_error_falls(page, ws_frames):
             break
     _close_notifications(page)
     page.wait_for_timeout(500)
-    SCREENSHOT.parent.mkdir(exist_ok=True)
-    page.screenshot(path=str(SCREENSHOT))
-    print(f"error {start_error:.1f} mm -> {best:.1f} mm in {time.time() - t0:.0f} s; screenshot {SCREENSHOT}")
+    shot = Path(os.environ.get(SCREENSHOT_ENV) or tmp_path / "screenshot.png")
+    shot.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(shot))
+    print(f"error {start_error:.1f} mm -> {best:.1f} mm in {time.time() - t0:.0f} s; screenshot {shot}")
     assert best <= 0.5 * start_error, f"error did not fall: {start_error:.1f} mm -> best {best:.1f} mm"
