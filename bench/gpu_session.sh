@@ -87,6 +87,7 @@ if [[ $TINY == 1 ]]; then
   SIM_ARGS=(--worlds 2 --min-time 0.05 --min-reps 1 --max-reps 2 --schedule serial,fused)
   PYTEST_ARGS=(tests/test_gpu_path.py)
   EXPERIMENT_REPEATS=1
+  SCENARIO_ARGS=(--max-iterations 2 --scenarios control/scenarios/patch_1.toml)
 else
   # schedule|modes: the predictor-only rows ("sim") for the baseline and the expected best only
   MPPI_RUNS=("parallel|mppi sim" "fused|mppi" "fused_shared|mppi sim" "fused_shared_fast|mppi" "fused_shared:64|mppi")
@@ -94,6 +95,7 @@ else
   SIM_ARGS=(--worlds 1,300,700,4096 --min-time 0.3 --schedule parallel,fused)
   # only the CUDA tests: the kit's warp has no CPU compiler (warp-clang) on the GPU machine
   PYTEST_ARGS=(tests/test_gpu_path.py -k on_cuda)
+  SCENARIO_ARGS=()
 fi
 
 # ---- 1. correctness on the device --------------------------------------------------------------
@@ -128,7 +130,10 @@ if python3 -c "import app.cmd_experiment" 2>/dev/null; then
   grep -q -- "--scenes" <<<"$help" && args+=(--scenes patch liver)
   step experiment "$(pct 75)" python3 -c "$EXP_PY" "${args[@]}" 2>&1 | tee "$WORK/experiment/experiment.log"
 else
-  echo "=== experiment: SKIPPED (app.cmd_experiment does not exist yet)"; echo "experiment missing" >> "$WORK/status"
+  # fallback: the shipped scenarios closed-loop on the device, a few seeds each
+  echo "=== experiment: app.cmd_experiment does not exist; running the shipped scenarios instead"
+  step scenarios "$(pct 75)" python3 bench/scenarios_on_device.py --device "$DEVICE" --seeds "$EXPERIMENT_REPEATS" \
+    ${SCENARIO_ARGS[@]+"${SCENARIO_ARGS[@]}"} --out "$WORK/experiment" 2>&1 | tee "$WORK/experiment/experiment.log"
 fi
 (cd "$WORK" && tar czf "$OUT/experiment.tar.gz" experiment) 2>/dev/null
 
