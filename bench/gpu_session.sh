@@ -141,6 +141,10 @@ fi
 step bench_sim "$(pct 95)" python3 bench/bench_sim.py --device "$DEVICE" --scenes patch,liver "${SIM_ARGS[@]}" 2>&1 \
   | tee "$OUT/bench_sim.txt"
 
+# ---- registers and spills of the kernels the device compiled --------------------------------------
+python3 bench/cubin_resources.py "$TISSUE_MPPI_KERNEL_CACHE" --match step_worlds_fused > "$WORK/regs.md" 2>&1
+python3 bench/cubin_resources.py "$TISSUE_MPPI_KERNEL_CACHE" --match solve_tetrahedra_gauss 2>&1 | tail -n +3 >> "$WORK/regs.md"
+
 # ---- summary, printed last ----------------------------------------------------------------------
 python3 - "$WORK" "$OUT" <<'EOF' | tee "$OUT/summary.md"
 import json, sys
@@ -182,6 +186,12 @@ if j.exists():
             cap = best["capture_s"]
             cell[scheds.index(best["schedule"])] += "" if frac != frac else f" [{100 * frac:.1f}%]"
             print(f"| {scene} | {M} | " + " | ".join(cell) + " | " + ("-" if cap != cap else f"{cap * 1e3:.0f}") + " |")
+regs = work / "regs.md"
+if regs.exists():
+    lines = regs.read_text().splitlines()
+    print(f"registers per thread (device-compiled cubins, {max(len(lines) - 2, 0)} kernels):")
+    for line in lines[:14]:
+        print("   ", line)
 log = work / "experiment" / "experiment.log"
 if log.exists():
     lines = [l for l in log.read_text().splitlines() if l.strip()]
