@@ -1,40 +1,72 @@
-"""Print reachable goal offsets for the patch scenarios (run once; the results are in control/scenarios/).
+"""Print reachable goals for the shipped scenarios (run once; the results are in control/scenarios/).
 
-A goal is made reachable by construction: the plant (true material, accurate solver) is driven by
-moving its gripper ``travel`` m along ``angle`` at 2 mm per 0.1 s step and settled; the target point's
-displacement is the goal offset. Printed: offset (mm), its length, and the plant's peak strain on the way.
+A goal is reachable by construction: the plant (true material, accurate solver) is driven by moving its
+grippers by ``travel`` m along ``direction`` at 2.5 mm per 0.1 s step, then settled; each target's
+displacement is its goal offset. Printed: offsets (mm), their lengths, and the plant's peak strain and
+gripper force on the way. Usage: ``python docs/experiments/make_goals.py [patch|liver|triangulation]``.
 """
+
+import sys
 
 import numpy as np
 
 from control.plant import Plant
 from sim.scenes import make_scene
 
-CONFIGS = [  # (target point m, gripper direction deg, gripper travel m)
-    ((0.040, 0.000, 0.0), 180, 0.014),
-    ((0.025, 0.000, 0.0), 20, 0.016),
-    ((0.030, -0.015, 0.0), 200, 0.020),
-    ((0.020, 0.010, 0.0), 0, 0.020),
-]
+# scene -> list of (targets: points (m) or surface-vertex indices, per-gripper directions, travel m)
+CONFIGS = {
+    "patch": [
+        ([(0.040, 0.000, 0.0)], [(-1.0, 0.0, 0.0)], 0.014),
+        ([(0.025, 0.000, 0.0)], [(0.940, 0.342, 0.0)], 0.016),
+        ([(0.030, -0.015, 0.0)], [(-0.940, -0.342, 0.0)], 0.020),
+        ([(0.020, 0.010, 0.0)], [(1.0, 0.0, 0.0)], 0.020),
+    ],
+    "liver": [
+        ([678], [(-1.0, 0.0, 1.0)], 0.035),
+        ([2272], [(0.0, 1.0, 1.0)], 0.035),
+        ([182], [(1.0, 0.0, 1.0)], 0.035),
+        ([712], [(-1.0, -1.0, 0.5)], 0.035),
+    ],
+    "triangulation": [
+        ([None, None], [(-1.0, -1.0, 0.6), (-1.0, 1.0, 0.6)], 0.025),
+    ],
+}
 
 
-def main() -> None:
-    scene = make_scene("patch")
+def targets_near_grippers(scene, k: int = 0) -> list[int]:
+    """One display-surface vertex per gripper, 30-40 mm from it (deterministic choice)."""
+    out = []
+    for g in scene.gripper_points:
+        d = np.linalg.norm(scene.surface_vertices - g, axis=1)
+        cand = np.where((d > 0.03) & (d < 0.04))[0]
+        out.append(int(cand[k % len(cand)]))
+    return out
+
+
+def main(name: str) -> None:
+    scene = make_scene(name)
     plant = Plant(scene)
     g0 = plant.gripper_positions()
-    for point, angle, travel in CONFIGS:
+    for targets, directions, travel in CONFIGS[name]:
+        if targets[0] is None:
+            targets = targets_near_grippers(scene)
+        points = np.array([scene.surface_vertices[t] if isinstance(t, int) else t for t in targets], float)
         plant.reset()
-        tet, w = scene.embed(np.array([point]), plant.model)
-        y0 = plant.points(tet, w)[0]
-        d = np.array([np.cos(np.radians(angle)), np.sin(np.radians(angle)), 0.0])
-        peak = 0.0
-        for k in range(int(np.ceil(travel / 0.002)) + 20):
-            plant.step(g0 + d * min(0.002 * (k + 1), travel))
-            peak = max(peak, plant.diagnostics()[0])
-        off = (plant.points(tet, w)[0] - y0) * 1e3
-        print(f"point {point} gripper {angle} deg {travel * 1e3:.0f} mm: goal_offset_mm = "
-              f"{np.round(off, 1).tolist()} (|.| = {np.linalg.norm(off):.1f} mm), plant peak strain {peak:.3f}")
+        tet, w = scene.embed(points, plant.model)
+        y0 = plant.points(tet, w)
+        d = np.array(directions, float)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        peak, force = 0.0, 0.0
+        for k in range(int(np.ceil(travel / 0.0025)) + 20):
+            plant.step(g0 + d * min(0.0025 * (k + 1), travel))
+            s, f = plant.diagnostics()
+            peak, force = max(peak, s), max(force, float(np.linalg.norm(f, axis=1).max()))
+        off = (plant.points(tet, w) - y0) * 1e3
+        print(f"{name} targets {targets} gripper directions {np.round(d, 3).tolist()} travel {travel * 1e3:.0f} mm:")
+        for t, o in zip(targets, off, strict=True):
+            print(f"    target {t}: goal_offset_mm = {np.round(o, 1).tolist()} (|.| = {np.linalg.norm(o):.1f} mm)")
+        print(f"    plant peak strain {peak:.3f}, peak gripper force {force:.2f} N")
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1] if len(sys.argv) > 1 else "patch")

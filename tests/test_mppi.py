@@ -1,0 +1,230 @@
+"""MPPI controller: importance weights, zero noise, determinism, the predictor is the simulator, bounds."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import warp as wp
+
+from control import MPPI, MPPIConfig, Plant, Task
+from control import kernels as K
+from sim import make_scene
+from sim.types import make_control, make_state
+
+
+def _seed(s: int = 0) -> None:
+    np.random.seed(s)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene("patch")
+
+
+@pytest.fixture(scope="module")
+def plant(scene):
+    return Plant(scene)
+
+
+def _task(scene, plant, offset_mm=(6.0, -3.0, 0.0)) -> Task:
+    p = np.array([[0.035, 0.005, 0.0]])
+    start = Task.from_points(scene, plant.model, p, p).points_from_positions(plant.positions(), plant.model)
+    return Task.from_points(scene, plant.model, p, start + np.asarray(offset_mm) * 1e-3)
+
+
+def _make(scene, plant, **overrides) -> MPPI:
+    cfg = dataclasses.replace(MPPIConfig(rollouts=8, horizon=3), **overrides)
+    return MPPI(scene, _task(scene, plant), cfg)
+
+
+def _weights(costs, temperature=1.0, adaptive=0, ess=4.0):
+    cost = wp.array(np.asarray(costs, np.float32), dtype=float, device="cpu")
+    w = wp.zeros(len(costs), dtype=float, device="cpu")
+    stats = wp.zeros(8, dtype=float, device="cpu")
+    wp.launch(K.importance_weights, dim=1, inputs=[temperature, ess, adaptive, cost], outputs=[w, stats], device="cpu")
+    return w.numpy().astype(np.float64), stats.numpy()
+
+
+# ---------------------------------------------------------------------------------------------------- weights
+@pytest.mark.parametrize("adaptive", [0, 1])
+@pytest.mark.parametrize(
+    "costs",
+    [
+        [5.0] * 16,  # all equal
+        [1e30, 2e30, 3e30, 1e30],  # huge
+        [0.0, 1e37, 3e38, 1e-30],  # extreme spread
+        [1.0, 1.0 + 1e-6, 1.0 + 2e-6],  # tiny spread
+        [3.0, float("inf"), float("nan"), 4.0],  # blown-up rollouts
+    ],
+)
+def test_weights_finite_and_normalised(costs, adaptive):
+    w, stats = _weights(costs, temperature=0.5, adaptive=adaptive)
+    assert np.all(np.isfinite(w))
+    assert np.all(w >= 0)
+    assert w.sum() == pytest.approx(1.0, abs=1e-5)
+    finite = np.isfinite(costs)
+    assert np.all(w[~finite] == 0)
+    best = int(np.nanargmin(np.where(finite, costs, np.inf)))
+    assert w[best] == pytest.approx(w.max())
+
+
+def test_weights_equal_costs_are_uniform():
+    w, _ = _weights([7.0] * 10, adaptive=1)
+    np.testing.assert_allclose(w, 0.1, atol=1e-6)
+
+
+def test_weights_match_eq13():
+    # eq. (13): w_m = exp(-(J_m - J_min)/lambda) / sum_j exp(-(J_j - J_min)/lambda)
+    costs = np.array([3.0, 1.0, 2.5, 10.0])
+    lam = 0.7
+    w, stats = _weights(costs, temperature=lam, adaptive=0)
+    ref = np.exp(-(costs - costs.min()) / lam)
+    np.testing.assert_allclose(w, ref / ref.sum(), rtol=1e-5)
+    assert stats[0] == pytest.approx(1.0)
+
+
+def test_adaptive_temperature_hits_ess_target():
+    rng = np.random.default_rng(1)
+    costs = rng.uniform(0, 1e4, 64)
+    w, stats = _weights(costs, adaptive=1, ess=8.0)
+    assert 1.0 / np.sum(w**2) == pytest.approx(8.0, rel=0.02)
+    assert stats[3] == pytest.approx(8.0, rel=0.02)
+
+
+def test_no_finite_cost_leaves_weights_zero():
+    w, stats = _weights([float("nan"), float("inf")])
+    assert np.all(w == 0)
+    assert stats[4] == 2
+
+
+# ---------------------------------------------------------------------------------------------------- controller
+def test_zero_noise_leaves_nominal_sequence(scene, plant):
+    _seed()
+    mppi = _make(scene, plant, noise_std=0.0)
+    u = np.zeros((3, 1, 3), np.float32)
+    u[:, 0, 0] = [-0.001, -0.0005, 0.0002]
+    mppi._nominal.assign(u)
+    cmd = mppi.command(plant.state)
+    np.testing.assert_allclose(cmd, plant.gripper_positions() + u[0], atol=1e-7)
+    # shifted by one, last entry repeated (shift_fill = "last")
+    np.testing.assert_allclose(mppi.nominal()[:, 0], u[[1, 2, 2], 0], atol=1e-7)
+    assert mppi.weights().sum() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_plain_shift_fills_zero(scene, plant):
+    mppi = _make(scene, plant, noise_std=0.0)
+    mppi = MPPI(scene, mppi.task, mppi.config.plain())
+    u = np.full((3, 1, 3), 0.0005, np.float32)
+    u[..., 2] = 0.0
+    mppi._nominal.assign(u)
+    mppi.command(plant.state)
+    np.testing.assert_allclose(mppi.nominal()[:, 0], [u[1, 0], u[2, 0], [0, 0, 0]], atol=1e-7)
+
+
+def test_fixed_seed_gives_same_run(scene, plant):
+    def run(seed):
+        m = _make(scene, plant, seed=seed)
+        return np.stack([m.command(plant.state) for _ in range(3)])
+
+    a, b, c = run(3), run(3), run(4)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_reset_restarts_the_same_sequence(scene, plant):
+    m = _make(scene, plant, seed=5)
+    first = [m.command(plant.state) for _ in range(2)]
+    m.reset()
+    again = [m.command(plant.state) for _ in range(2)]
+    np.testing.assert_array_equal(np.stack(first), np.stack(again))
+
+
+def test_commands_respect_rate_limit_workspace_and_plane(scene, plant):
+    m = _make(scene, plant, noise_std=0.02, rate_limit=0.002)
+    g0 = plant.gripper_positions()
+    for _ in range(3):
+        cmd = m.command(plant.state)
+        assert np.linalg.norm(cmd - g0, axis=1).max() <= 0.002 + 1e-6
+        assert np.all(cmd[:, 2] == pytest.approx(g0[:, 2]))  # patch: planar
+        lo, hi = scene.workspace
+        assert np.all(cmd >= lo - 1e-7) and np.all(cmd <= hi + 1e-7)
+    targets = m._targets.numpy()  # (H, M, G, 3): every sampled path inside the box
+    assert np.all(targets >= scene.workspace[0] - 1e-7) and np.all(targets <= scene.workspace[1] + 1e-7)
+    steps = np.diff(np.concatenate([np.broadcast_to(g0, (1, *targets.shape[1:])), targets]), axis=0)
+    assert np.linalg.norm(steps, axis=-1).max() <= 0.002 + 1e-6
+
+
+def test_predictor_rollout_matches_plant_without_mismatch(scene, plant):
+    """With stiffness_scale 1 and the plant's solver settings, world 0 (the nominal sequence) of the
+    predictor ends where the plant ends when driven by the same gripper targets: the predictor really is
+    the simulator."""
+    H = 3
+    cfg = MPPIConfig(rollouts=4, horizon=H, noise_std=0.0, stiffness_scale=1.0, substeps=plant.solver.substeps,
+                     iterations=plant.solver.iterations, dt=plant.dt, integral_gain=0.0)  # fmt: skip
+    m = MPPI(scene, _task(scene, plant), cfg)
+    u = np.zeros((H, 1, 3), np.float32)
+    u[:, 0] = [-0.002, 0.001, 0.0]
+    m._nominal.assign(u)
+    m.command(plant.state)
+    predicted = m.state.positions.numpy()[0]
+    ref_state = make_state(plant.model, 1)
+    ref_state.assign(plant.state)
+    ctrl = make_control(plant.model, 1)
+    p = plant.gripper_positions()
+    for t in range(H):
+        p = p + u[t]
+        ctrl.gripper_targets.assign(p[None].astype(np.float32))
+        plant.solver.step(ref_state, ref_state, ctrl, plant.dt)
+    ref = ref_state.positions.numpy()[0]
+    moved = np.abs(ref - plant.positions()).max()
+    assert moved > 1e-3  # the tissue did move
+    np.testing.assert_allclose(predicted, ref, atol=1e-6)
+
+
+def test_mismatch_changes_the_prediction(scene, plant):
+    def predicted(scale):
+        cfg = MPPIConfig(rollouts=2, horizon=2, noise_std=0.0, stiffness_scale=scale)
+        m = MPPI(scene, _task(scene, plant), cfg)
+        u = np.zeros((2, 1, 3), np.float32)
+        u[:, 0] = [-0.002, 0.0, 0.0]
+        m._nominal.assign(u)
+        m.command(plant.state)
+        return m.state.positions.numpy()[0]
+
+    assert np.abs(predicted(1.0) - predicted(0.5)).max() > 1e-6
+    assert MPPI(scene, _task(scene, plant), MPPIConfig(stiffness_scale=0.7)).model.youngs_modulus.numpy()[0] == (
+        pytest.approx(0.7 * scene.material.youngs_modulus)
+    )
+
+
+def test_config_refuses_bad_values():
+    with pytest.raises(ValueError, match="rollouts"):
+        MPPIConfig(rollouts=1)
+    with pytest.raises(ValueError, match="noise_beta"):
+        MPPIConfig(noise_beta=1.0)
+    with pytest.raises(ValueError, match="shift_fill"):
+        MPPIConfig(shift_fill="wrap")
+
+
+def test_set_goals_and_task_errors(scene, plant):
+    m = _make(scene, plant)
+    g = m.task.goals + 0.001
+    m.set_goals(g)
+    np.testing.assert_allclose(m._goals.numpy(), g, atol=1e-7)
+    np.testing.assert_allclose(m.task.errors(g), 0.0, atol=1e-12)
+    with pytest.raises(IndexError, match="target 3"):
+        m.task.set_goal(3, [0, 0, 0])
+
+
+def test_task_refuses_far_point(scene, plant):
+    with pytest.raises(ValueError, match="outside the tissue"):
+        Task.from_points(scene, plant.model, [[0.0, 0.0, 0.05]], [[0.0, 0.0, 0.05]])
+    with pytest.raises(ValueError, match="surface vertex"):
+        Task.from_vertices(scene, plant.model, [10**6], [[0, 0, 0]])
+
+
+def test_cuda_graph_needs_cuda(scene, plant):
+    with pytest.raises(ValueError, match="CUDA"):
+        _make(scene, plant, use_cuda_graph=True)
