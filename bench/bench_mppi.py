@@ -190,18 +190,27 @@ def bench_task(scene, model):
     return Task.from_points(scene, model, p[None], (p + np.array([0.0, 0.01, 0.0]))[None])
 
 
-def parse_schedule(label: str) -> tuple[str, bool, bool, int | None]:
-    """A bench label (one of SCHEDULES, a fused one optionally with ':B' threads per world) ->
-    (solver schedule, shared positions, fast math, block dim)."""
-    name, _, bd = label.partition(":")
-    if name not in SCHEDULES or (bd and not (bd.isdigit() and name.startswith("fused") and 1 <= int(bd) <= 1024)):
-        raise ValueError(f"schedule {label!r}: allowed {SCHEDULES}, fused ones optionally with ':B', 1 <= B <= 1024")
-    return name.split("_")[0], "_shared" in name, name.endswith("_fast"), int(bd) if bd else None
+def parse_schedule(label: str) -> tuple[str, bool, bool, int | None, int | None]:
+    """A bench label -> (solver schedule, shared positions, fast math, block dim, register cap).
+
+    Labels: one of SCHEDULES; a fused one may add ':B' (B threads per world, 1..1024) and/or '@R'
+    (at most R registers per thread, 16..255), e.g. 'fused_shared:96@112'."""
+    rest, _, regs = label.partition("@")
+    name, _, bd = rest.partition(":")
+    ok = name in SCHEDULES and (not (bd or regs) or name.startswith("fused"))
+    ok = ok and (not bd or (bd.isdigit() and 1 <= int(bd) <= 1024)) and (not regs or (regs.isdigit() and
+                                                                                   16 <= int(regs) <= 255))
+    if not ok:
+        raise ValueError(f"schedule {label!r}: allowed {SCHEDULES}; a fused one may add ':B' (1 <= B <= 1024) "
+                         f"and '@R' (16 <= R <= 255), e.g. 'fused_shared:96@112'")  # fmt: skip
+    return (name.split("_")[0], "_shared" in name, name.endswith("_fast"), int(bd) if bd else None,
+            int(regs) if regs else None)  # fmt: skip
 
 
 def configure(solver, label: str) -> None:
     """Set a solver's schedule from a bench label (read by XPBDSolver.step at every call)."""
-    solver.schedule, solver.fused_shared, solver.fused_fast_math, solver.fused_block_dim = parse_schedule(label)
+    (solver.schedule, solver.fused_shared, solver.fused_fast_math, solver.fused_block_dim,
+     solver.fused_max_registers) = parse_schedule(label)  # fmt: skip
 
 
 _CPU_TIMES: list[float] = []  # process CPU time of the last _times() call, s per rep

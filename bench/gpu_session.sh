@@ -12,7 +12,8 @@
 #   0. wheels from .whl into /tmp/site (trimesh, meshio, tyro + its needs), environment report
 #   1. pytest tests/test_gpu_path.py on CUDA (fused == parallel, graph replay, both fused variants)
 #   2. bench/bench_mppi.py --device cuda (patch + liver; M = 2 300 500 700 1000 4096; schedules parallel,
-#      fused, fused_shared, fused_shared_fast, fused_shared:64, one process each, merged)
+#      fused, fused_shared, fused_shared_fast, fused_shared:64 (64 threads per world),
+#      fused_shared@112 (at most 112 registers per thread), one process each, merged)
 #   3. tissue-mppi experiment --device cuda (patch + liver), through app.cmd_experiment directly
 #      (app.cli would import the web app and viser, which the GPU machine lacks)
 #   4. bench/bench_sim.py --device cuda --schedule parallel,fused
@@ -90,7 +91,8 @@ if [[ $TINY == 1 ]]; then
   SCENARIO_ARGS=(--max-iterations 2 --scenarios control/scenarios/patch_1.toml)
 else
   # schedule|modes: the predictor-only rows ("sim") for the baseline and the expected best only
-  MPPI_RUNS=("parallel|mppi sim" "fused|mppi" "fused_shared|mppi sim" "fused_shared_fast|mppi" "fused_shared:64|mppi")
+  MPPI_RUNS=("parallel|mppi sim" "fused|mppi" "fused_shared|mppi sim" "fused_shared_fast|mppi" "fused_shared:64|mppi"
+             "fused_shared@112|mppi")
   MPPI_ARGS=(--rollouts 2 300 500 700 1000 4096 --reps 30)
   SIM_ARGS=(--worlds 1,300,700,4096 --min-time 0.3 --schedule parallel,fused)
   # only the CUDA tests: the kit's warp has no CPU compiler (warp-clang) on the GPU machine

@@ -255,12 +255,26 @@ step_worlds_fused_fast = wp.kernel(_fused_global_py, name="step_worlds_fused_fas
                                    module_options=_FAST)  # fmt: skip
 step_worlds_fused_shared_fast = wp.kernel(_fused_shared_py, name="step_worlds_fused_shared_fast", module="unique",
                                           module_options=_FAST)  # fmt: skip
-KERNELS = {  # (shared positions, fast math) -> kernel
-    (False, False): step_worlds_fused,
-    (True, False): step_worlds_fused_shared,
-    (False, True): step_worlds_fused_fast,
-    (True, True): step_worlds_fused_shared_fast,
+KERNELS = {  # (shared positions, fast math, register cap or None) -> kernel
+    (False, False, None): step_worlds_fused,
+    (True, False, None): step_worlds_fused_shared,
+    (False, True, None): step_worlds_fused_fast,
+    (True, True, None): step_worlds_fused_shared_fast,
 }
+
+
+def fused_kernel(shared: bool, fast_math: bool, max_registers: int | None = None):
+    """The fused kernel variant; one with a register cap (``__maxnreg__``: more resident worlds per SM,
+    at the risk of spills) is built on first use in a module of its own."""
+    key = (bool(shared), bool(fast_math), int(max_registers) if max_registers else None)
+    if key not in KERNELS:
+        if not 16 <= key[2] <= 255:
+            raise ValueError(f"fused_max_registers must lie in [16, 255], got {max_registers}")
+        py = _fused_shared_py if shared else _fused_global_py
+        name = f"{py.__name__}{'_fast' if fast_math else ''}_r{key[2]}"
+        KERNELS[key] = wp.kernel(py, name=name, module="unique", cuda_max_registers=key[2],
+                                 module_options={"fast_math": bool(fast_math), "enable_backward": False})  # fmt: skip
+    return KERNELS[key]
 
 
 def default_block_dim(model, device: str) -> int:
@@ -277,7 +291,12 @@ class FusedStepper:
     """Device-side colour offsets and launch settings for one model (built once per solver)."""
 
     def __init__(
-        self, model, block_dim: int | None = None, shared: bool | None = None, fast_math: bool = False
+        self,
+        model,
+        block_dim: int | None = None,
+        shared: bool | None = None,
+        fast_math: bool = False,
+        max_registers: int | None = None,
     ) -> None:
         self.model = model
         self.block_dim = int(block_dim) if block_dim else default_block_dim(model, model.device)
@@ -285,7 +304,7 @@ class FusedStepper:
         if shared and not fits:
             raise ValueError(f"fused_shared needs num_nodes <= {SHARED_NODE_CAPACITY}, the model has {model.num_nodes}")
         self.shared = bool(shared) and fits
-        self.kernel = KERNELS[(self.shared, bool(fast_math))]
+        self.kernel = fused_kernel(self.shared, fast_math, max_registers)
         self.tet_offsets = wp.array(np.asarray(model.tet_colour_offsets, np.int32), dtype=int, device=model.device)
         self.attach_offsets = wp.array(
             np.asarray(model.attach_colour_offsets, np.int32), dtype=int, device=model.device
@@ -310,15 +329,17 @@ def step_fused(solver, num_worlds: int, h: float, s, grip_end, x, v) -> None:
     """The ``schedule="fused"`` body of ``XPBDSolver.step`` (called from sim/solver.py).
 
     Optional solver attributes: ``fused_block_dim`` (threads per world; default from the colours),
-    ``fused_shared`` (positions in shared memory; default False) and ``fused_fast_math`` (the kernels
-    compiled with fast math; default False)."""
+    ``fused_shared`` (positions in shared memory; default False), ``fused_fast_math`` (the kernels
+    compiled with fast math; default False) and ``fused_max_registers`` (a register cap per thread;
+    default none)."""
     key = (
         id(solver.model),
         getattr(solver, "fused_block_dim", None),
         bool(getattr(solver, "fused_shared", False)),
         bool(getattr(solver, "fused_fast_math", False)),
+        getattr(solver, "fused_max_registers", None),
     )
     if getattr(solver, "_fused_key", None) != key:
-        solver._fused = FusedStepper(solver.model, key[1], key[2], key[3])
+        solver._fused = FusedStepper(solver.model, *key[1:])
         solver._fused_key = key
     solver._fused.launch(solver, num_worlds, h, s, grip_end, x, v)

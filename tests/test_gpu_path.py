@@ -32,12 +32,13 @@ def cpu_blocks():
 
 
 def _run(model, schedule: str, device: str, block_dim: int | None = None, shared: bool = False, fast: bool = False,
-         steps: int = 3, worlds: int = 3):  # fmt: skip
+         max_registers: int | None = None, steps: int = 3, worlds: int = 3):  # fmt: skip
     """Positions (W, N, 3) after ``steps`` control steps with the grippers moving differently per world."""
     solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule)
     solver.fused_block_dim = block_dim
     solver.fused_shared = shared
     solver.fused_fast_math = fast
+    solver.fused_max_registers = max_registers
     state, ctl = make_state(model, worlds), make_control(model, worlds)
     g0 = ctl.gripper_targets.numpy()
     push = np.array([0.004, -0.002, 0.001], np.float32)
@@ -83,6 +84,13 @@ def test_fused_kernel_compiles_for_hopper(tmp_path):
     assert paths and all(p.exists() and p.stat().st_size > 0 for p in paths)
 
 
+def test_fused_register_cap_is_checked():
+    from sim.solver_gpu import fused_kernel
+
+    with pytest.raises(ValueError, match="fused_max_registers"):
+        fused_kernel(True, False, 8)
+
+
 def test_fused_shared_refuses_a_mesh_too_large_for_shared_memory():
     from sim.solver_gpu import SHARED_NODE_CAPACITY, FusedStepper
 
@@ -94,12 +102,13 @@ def test_fused_shared_refuses_a_mesh_too_large_for_shared_memory():
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 @pytest.mark.parametrize("scene", ["patch", "liver"])
-@pytest.mark.parametrize(("shared", "fast"), [(False, False), (True, False), (True, True)],
-                         ids=["global", "shared", "shared_fast_math"])  # fmt: skip
-def test_fused_matches_parallel_on_cuda(scene, shared, fast):
+@pytest.mark.parametrize(("shared", "fast", "regs"), [(False, False, None), (True, False, None), (True, True, None),
+                                                      (True, False, 112)],
+                         ids=["global", "shared", "shared_fast_math", "shared_112_registers"])  # fmt: skip
+def test_fused_matches_parallel_on_cuda(scene, shared, fast, regs):
     model = make_scene(scene).build("cuda").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
     x_ref, _ = _run(model, "parallel", "cuda")
-    x, _ = _run(model, "fused", "cuda", shared=shared, fast=fast)
+    x, _ = _run(model, "fused", "cuda", shared=shared, fast=fast, max_registers=regs)
     moved = np.abs(x_ref - model.rest_positions_np).max()
     assert moved > 1e-3
     # IEEE: the same operations in the same order (FMA contraction may differ between the kernels);
