@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import tyro
+
 
 def run_cmd(
-    scenario: str,
+    scenario: tyro.conf.Positional[str],
     out: Path = Path("result.json"),
     device: str | None = None,
     rollouts: int | None = None,

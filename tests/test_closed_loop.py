@@ -1,0 +1,103 @@
+"""The headless closed loop: convergence, the run command's JSON, unreachable goals, plant blow-ups."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from control import Plant, run_scenario
+from control.scenario import load_scenario, parse_scenario
+
+SMALL = {
+    "scene": "patch",
+    "grippers": [{"point": [0.05, 0.0, 0.0]}],
+    "targets": [{"point": [0.035, 0.005, 0.0], "goal_offset_mm": [-5.0, 2.0, 0.0]}],
+    "controller": {"rollouts": 12, "horizon": 3},
+    "safety": {"strain_limit": 0.5},
+    "run": {"max_iterations": 40, "seed": 1},
+}
+JSON_FIELDS = {"success", "iterations", "final_error_mm", "wall_time_s", "time_per_iteration_s", "peak_strain",
+               "strain_limit", "peak_gripper_force_n", "error_mm", "rollouts", "horizon", "device"}  # fmt: skip
+
+
+def test_small_closed_loop_converges():
+    r = run_scenario(parse_scenario(SMALL))
+    assert r.success, r.message
+    err = np.asarray(r.error_mm)
+    assert err.shape == (r.iterations + 1, 1)
+    assert err[0, 0] > 4.0 and err[-1, 0] < 2.5
+    assert r.peak_strain <= r.strain_limit
+    assert len(r.iteration_s) == r.iterations
+    assert JSON_FIELDS <= set(r.to_json())
+
+
+@pytest.mark.slow
+def test_shipped_patch_scenario_converges_under_mismatch():
+    sc = load_scenario("patch_1").with_overrides(max_iterations=60)
+    assert sc.predictor["stiffness_scale"] == 0.7
+    r = run_scenario(sc)
+    assert r.success, r.message
+    assert max(r.final_error_mm) < 2.5
+    assert r.peak_strain <= r.strain_limit
+
+
+def test_run_command_writes_json_and_plot(tmp_path):
+    from app.cli import main
+
+    toml = tmp_path / "small.toml"
+    toml.write_text("""
+scene = "patch"
+[[grippers]]
+point = [0.05, 0.0, 0.0]
+[[targets]]
+point = [0.035, 0.005, 0.0]
+goal_offset_mm = [-5.0, 2.0, 0.0]
+[safety]
+strain_limit = 0.5
+[controller]
+rollouts = 300
+""")
+    out = tmp_path / "r.json"
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(toml), "--out", str(out), "--rollouts", "12", "--horizon", "3", "--seed", "1",
+              "--max-iterations", "40", "--plots", "--quiet"])  # fmt: skip
+    assert e.value.code == 0
+    data = json.loads(out.read_text())
+    assert JSON_FIELDS <= set(data)
+    assert data["rollouts"] == 12 and data["horizon"] == 3 and data["success"] is True
+    assert out.with_suffix(".png").stat().st_size > 1000
+
+
+def test_run_command_reports_bad_scenario(tmp_path, capsys):
+    from app.cli import main
+
+    toml = tmp_path / "bad.toml"
+    toml.write_text('scene = "patch"\n[controller]\nrollouts = "lots"\n')
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(toml), "--out", str(tmp_path / "r.json")])
+    assert "controller.rollouts must be an integer" in str(e.value.code)
+
+
+def test_unreachable_goal_ends_with_message():
+    data = dict(SMALL, targets=[{"point": [0.035, 0.005, 0.0], "goal_offset_mm": [0.0, 0.0, 60.0]}],
+                run={"max_iterations": 3})  # fmt: skip
+    r = run_scenario(parse_scenario(data))
+    assert not r.success and r.iterations == 3
+    assert "max_iterations = 3 reached" in r.message
+
+
+def test_plant_blow_up_is_detected(monkeypatch):
+    original = Plant.step
+
+    def exploding(self, targets, dt=None):
+        original(self, targets, dt)
+        x = self.state.positions.numpy()
+        x[0, 0] = np.nan
+        self.state.positions.assign(x)
+
+    monkeypatch.setattr(Plant, "step", exploding)
+    r = run_scenario(parse_scenario(dict(SMALL, run={"max_iterations": 5})))
+    assert not r.success and r.iterations == 1
+    assert "blew up" in r.message
