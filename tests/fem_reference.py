@@ -70,3 +70,19 @@ def fem_displacement(
             return u[nd.T]
         active = new_active
     raise RuntimeError("contact active set did not settle")
+
+
+def fem_nodal_forces(
+    rest: np.ndarray, tets: np.ndarray, youngs_modulus: float, poisson_ratio: float, displacement: np.ndarray
+) -> np.ndarray:
+    """(N, 3) N: K u, the external force each node needs to hold displacement ``displacement`` (N, 3) m.
+
+    The tissue's reaction on a gripper holding nodes S is then -sum_{i in S} (K u)_i.
+    """
+    mesh = MeshTet(np.ascontiguousarray(np.asarray(rest, float).T), np.ascontiguousarray(np.asarray(tets).T))
+    basis = Basis(mesh, ElementVector(ElementTetP1()))
+    K = asm(linear_elasticity(*lame_parameters(youngs_modulus, poisson_ratio)), basis)
+    nd = basis.nodal_dofs
+    u = np.zeros(basis.N)
+    u[nd.T] = displacement
+    return (K @ u)[nd.T]
