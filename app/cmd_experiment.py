@@ -1,0 +1,43 @@
+"""``tissue-mppi experiment``: the paper's protocol on the shipped scenarios, written as a Markdown report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def experiment_cmd(
+    repeats: int = 10,
+    device: str = "cpu",
+    out_dir: Path = Path("docs/experiments"),
+    max_iterations: int = 100,
+    plain_repeats: int = 3,
+    rollout_sweep: list[int] = [16, 32, 64],  # noqa: B006
+    sweep_repeats: int = 2,
+    no_liver: bool = False,
+    no_triangulation: bool = False,
+) -> int:
+    """Run the patch targets x REPEATS seeds (improved and plain MPPI), a rollout sweep, the 4 liver
+    configurations and the triangulation; write OUT_DIR/README.md (tables beside the paper's numbers,
+    naming the machine), PNGs and runs.json.
+
+    Args:
+        repeats: seeds per patch target (paper: 50).
+        device: cpu or cuda.
+        out_dir: where the report goes.
+        max_iterations: per patch run.
+        plain_repeats: seeds per patch target for plain MPPI (eqs. 11-14); 0 skips.
+        rollout_sweep: values of M for the sweep (paper: 300 500 700, affordable on a GPU).
+        sweep_repeats: seeds per patch target and M.
+        no_liver: skip the liver configurations.
+        no_triangulation: skip the triangulation.
+    """
+    from control.experiment import Protocol, run_experiment
+
+    if repeats < 1 or plain_repeats < 0 or sweep_repeats < 0 or any(m < 2 for m in rollout_sweep):
+        raise SystemExit("error: --repeats must be >= 1, --plain-repeats / --sweep-repeats >= 0, --rollout-sweep >= 2")
+    p = Protocol(repeats=repeats, device=device, max_iterations=max_iterations, plain_repeats=plain_repeats,
+                 rollout_sweep=list(rollout_sweep) if sweep_repeats else [], sweep_repeats=sweep_repeats,
+                 liver=not no_liver, triangulation=not no_triangulation)  # fmt: skip
+    report = run_experiment(p, Path(out_dir), log=lambda s: print(s, flush=True))
+    print(f"wrote {report}")
+    return 0

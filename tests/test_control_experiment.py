@@ -1,0 +1,39 @@
+"""The experiment report: tables and figures from run results (no simulation here)."""
+
+from __future__ import annotations
+
+from control.experiment import Protocol, write_report
+from control.runner import RunResult
+
+
+def _result(name: str, seed: int, success: bool, iterations: int, variant: str = "improved") -> RunResult:
+    err = [[12.0]] + [[12.0 * 0.7 ** (k + 1)] for k in range(iterations)]
+    return RunResult(
+        scenario=f"/x/{name}.toml", success=success, message="", iterations=iterations, final_error_mm=err[-1],
+        initial_error_mm=err[0], wall_time_s=0.5 * iterations, setup_time_s=1.0, time_per_iteration_s=0.5,
+        peak_strain=0.3, strain_limit=0.5, peak_gripper_force_n=0.4, force_limit_n=5.0, error_mm=err,
+        gripper_mm=[[[50.0, 0.0, 0.0]]] * (iterations + 1), strain=[0.1] * (iterations + 1),
+        iteration_s=[0.5] * iterations, rollouts=32, horizon=6, device="cpu", seed=seed, variant=variant,
+        stiffness_scale=0.7, tolerance_mm=2.5, config={"rollouts": 32, "horizon": 6, "temperature": 10.0},
+    )  # fmt: skip
+
+
+def test_report_has_tables_machine_and_figures(tmp_path):
+    results = {
+        "patch": [_result(f"patch_{i}", s, True, 8) for i in range(1, 5) for s in range(2)],
+        "patch_plain": [_result(f"patch_{i}", 0, i != 4, 30 if i != 4 else 100, "plain") for i in range(1, 5)],
+        "sweep_16": [_result("patch_1", 0, True, 12)],
+        "liver": [_result(f"liver_{i}", 0, True, 40) for i in range(1, 5)],
+        "triangulation": [_result("triangulation", 0, False, 150)],
+    }
+    p = Protocol(repeats=2, plain_repeats=1, rollout_sweep=[16], sweep_repeats=1)
+    report = write_report(results, p, tmp_path, elapsed_s=60.0, load=(1.0, 2.0))
+    text = report.read_text()
+    assert "CPU (" in text and "Load average" in text
+    assert "| **all 8** | 8/8 (100%)" in text
+    assert "| plain | 3/4 (75%)" in text
+    assert "| 300 (paper, GPU) | 93% | 72 | 0.59 |" in text
+    assert "| triangulation | 12.0 |" in text and "| NO |" in text
+    for png in ("patch_errors.png", "patch_plain_errors.png", "liver_errors.png", "triangulation_errors.png"):
+        assert (tmp_path / png).stat().st_size > 1000
+    assert (tmp_path / "runs.json").exists()
