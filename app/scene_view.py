@@ -80,7 +80,7 @@ class SceneView:
         lo, hi = v.min(axis=0), v.max(axis=0)
         centre = (lo + hi) / 2
         ext = float(np.max(hi - lo))
-        pos = centre + np.array([0.25 * ext, -1.0 * ext, 0.85 * ext])
+        pos = centre + np.array([0.2 * ext, -0.8 * ext, 0.7 * ext])
         self.server.initial_camera.position = pos
         self.server.initial_camera.look_at = centre + np.array([0.2 * ext, 0.0, 0.0])  # leave room for the panel
         self.server.initial_camera.near = 0.01 * ext
@@ -103,6 +103,9 @@ class SceneView:
         )  # fmt: skip
         self._heat_shown = False
         fixed = model.rest_positions_np[model.fixed_np]
+        # only clamps on or near the displayed tissue (the liver's bed and its rim are not drawn)
+        d = np.linalg.norm(fixed[:, None, :] - v[None, :: max(1, len(v) // 500), :], axis=2).min(axis=1)
+        fixed = fixed[d < 0.05 * ext]
         if len(fixed):
             self._handles["clamps"] = api.add_point_cloud(
                 "/clamps", points=fixed.astype(np.float32), colors=CLAMP, point_size=0.5 * self.marker_radius,
@@ -122,7 +125,7 @@ class SceneView:
         G = len(snap.grippers)
         for g in range(G):
             gizmo = api.add_transform_controls(
-                f"/gripper/{g}", scale=0.25 * ext, disable_rotations=True,
+                f"/gripper/{g}", scale=0.15 * ext, disable_rotations=True,
                 active_axes=(True, True, not sc.planar), position=tuple(snap.grippers[g]), depth_test=False,
             )  # fmt: skip
             api.add_cylinder(
@@ -138,11 +141,11 @@ class SceneView:
         if sc.name == "triangulation":
             self._handles["tri_now"] = api.add_line_segments(
                 "/triangle/current", points=np.zeros((1, 2, 3), np.float32), colors=TRIANGLE,
-                thickness=0.3 * self.marker_radius, visible=False,
+                thickness=0.45 * self.marker_radius, visible=False,
             )  # fmt: skip
             self._handles["tri_goal"] = api.add_line_segments(
                 "/triangle/desired", points=np.zeros((1, 2, 3), np.float32), colors=TRIANGLE,
-                thickness=0.3 * self.marker_radius, visible=False,
+                thickness=0.45 * self.marker_radius, visible=False,
             )  # fmt: skip
         self.update(snap)
 
@@ -232,7 +235,7 @@ class SceneView:
                 a = sc.anchor_points[0]
                 now = np.stack([a, snap.targets[0], snap.targets[1]])
                 goal = np.stack([a, snap.goals[0], snap.goals[1]])
-                h["tri_now"].points = dashed_segments(now, dash=1.5 * self.marker_radius).astype(np.float32)
+                h["tri_now"].points = dashed_segments(now, dash=2.0 * self.marker_radius).astype(np.float32)
                 h["tri_goal"].points = np.stack([goal, np.roll(goal, -1, axis=0)], axis=1).astype(np.float32)
             h["tri_now"].visible = show
             h["tri_goal"].visible = show

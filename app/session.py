@@ -196,7 +196,8 @@ class Session:
         with self._lock:
             self._targets.append(Target(int(tet[0]), w[0], np.asarray(point, float), np.zeros(3)))
             self._task_dirty = True
-        return self.set_goal(len(self._targets) - 1, goal)[1], "target added"
+        q, clamped = self.set_goal(len(self._targets) - 1, goal)
+        return True, f"target {len(self._targets)} added" + (" (goal clamped to the workspace)" if clamped else "")
 
     def remove_target(self, k: int) -> None:
         with self._lock:
@@ -426,14 +427,26 @@ class Session:
             goals = np.stack([t.goal for t in targets]) if targets else np.zeros((0, 3))
         if mode == "autonomy":
             t0 = time.perf_counter()
-            if self._controller is None or self._controller_dirty or self._task_dirty:
-                self._controller = self.controller_factory(self.scene, self.plant, targets, s)
-                self._controller_dirty = self._task_dirty = False
-            elif self._autonomy_fresh and hasattr(self._controller, "reset"):
-                self._controller.reset()
-            self._autonomy_fresh = False
-            self._controller.set_goals(goals)
-            cmd = np.asarray(self._controller.command(self.plant), float).reshape(cur.shape)
+            try:
+                if self._controller is None or self._controller_dirty or self._task_dirty:
+                    self._controller = self.controller_factory(self.scene, self.plant, targets, s)
+                    self._controller_dirty = self._task_dirty = False
+                elif self._autonomy_fresh and hasattr(self._controller, "reset"):
+                    self._controller.reset()
+                self._autonomy_fresh = False
+                self._controller.set_goals(goals)
+                cmd = np.asarray(self._controller.command(self.plant), float).reshape(cur.shape)
+                if not np.all(np.isfinite(cmd)):
+                    raise FloatingPointError("the controller returned a non-finite command")
+            except Exception as e:  # a controller failure stops autonomy, not the server (no reset)
+                traceback.print_exc()
+                self._controller = None
+                with self._lock:
+                    self._mode, self._success = "idle", False
+                    self._message = f"autonomy stopped: controller error: {type(e).__name__}: {e}"
+                    self._note("Controller error", self._message, "error")
+                self.plant.step(cur)
+                return cur
             # the controller bounds its own commands; the app enforces them again (rate and workspace)
             lo, hi = self.scene.workspace
             d = cmd - cur

@@ -230,3 +230,36 @@ def test_thread_runs_and_closes():
         time.sleep(0.05)
     s.close()
     assert s.snapshot.version >= 3
+
+
+def test_pick_grasp_point_and_scene_change_rebuild():
+    s, _ = _make()
+    s.step_once()
+    version = s.snapshot.scene_version
+    v = _free_top_vertex(s, [0.0, 0.03])
+    ok, msg = s.pick_grasp_vertex(v)
+    assert ok and "gripper 1" in msg
+    snap = s.step_once()
+    assert snap.scene_version == version + 1
+    np.testing.assert_allclose(s.scene.gripper_points[0], s.scene.surface_vertices[v])
+    clamped = int(np.where(s._vertex_clamped)[0][0])
+    assert not s.pick_grasp_vertex(clamped)[0]
+    s.add_target_vertex(_free_top_vertex(s, [0.02, 0.0]))
+    s.set_scene("triangulation")
+    snap = s.step_once()
+    assert s.scene.name == "triangulation" and snap.grippers.shape == (2, 3) and len(snap.targets) == 0
+    with pytest.raises(ValueError, match="nor a mesh path"):
+        s.set_scene("no-such-scene")
+
+
+def test_controller_error_stops_autonomy_without_reset():
+    def broken(*_):
+        raise RuntimeError("boom")
+
+    s = Session("patch", controller_factory=broken, realtime=False)
+    s.step_once()
+    s.add_target_vertex(_free_top_vertex(s, [0.02, 0.0]))
+    s.start_autonomy()
+    snap = s.step_once()
+    assert snap.mode == "idle" and snap.success is False and "boom" in snap.message
+    assert not any("blow-up" in n[1] for n in s.notifications_since(0))

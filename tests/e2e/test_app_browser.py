@@ -31,6 +31,13 @@ PROJECT = """
   });
 }
 """
+# current (deformed) positions of display-surface vertices, read from the tissue mesh in the page
+VERTICES = """
+(idx) => {
+  let g = null; window.__viserMutable.nodeRefFromName['/tissue'].traverse(c => { if (c.isMesh && !g) g = c.geometry; });
+  const a = g.attributes.position.array; return idx.map(i => [a[3 * i], a[3 * i + 1], a[3 * i + 2]]);
+}
+"""
 HAS_NODE = "(name) => !!(window.__viserMutable && window.__viserMutable.nodeRefFromName[name])"
 # count distinct tissue geometries / vertex uploads seen by the browser over `ms`
 COUNT_MESH_UPDATES = """
@@ -68,7 +75,7 @@ def test_pick_drag_autonomy_error_falls(page, ws_frames, browser, server_url, tm
     v = int(top[np.argmin(np.linalg.norm(V[top, :2] - [0.035, 0.0], axis=1))])
 
     # click the tissue over vertex v: a target appears with its goal marker
-    (x, y), = page.evaluate(PROJECT, ["/tissue", [V[v].tolist()]])
+    (x, y), = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [v])])
     page.mouse.click(x, y)
     page.wait_for_function(HAS_NODE, arg="/goals/0", timeout=20_000)
     page.wait_for_function("() => /error \\(mm\\): [0-9]/.test(document.body.innerText)", timeout=20_000)

@@ -1,0 +1,103 @@
+"""Make the README screenshots of the web app (not a test): ``python tests/e2e/screenshots.py [--scene liver]``.
+
+Starts ``tissue-mppi serve`` for the scene, opens it in headless Chromium (as the e2e test does), picks
+targets by clicking the tissue, drags their goals, optionally starts autonomy, and saves
+``docs/screenshot_<scene>.png`` (and ``..._heatmap.png`` with the strain heatmap on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+REPO = HERE.parents[1]
+
+from conftest import CHROMIUM, CHROMIUM_ARGS, _free_port  # noqa: E402
+from test_app_browser import HAS_NODE, PROJECT, VERTICES, _close_notifications  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scene", default="liver")
+    ap.add_argument("--points", default="-0.05,-0.03;0.0,0.04", help="x,y (m) of targets to click, ';'-separated")
+    ap.add_argument("--goal-dx-mm", type=float, default=25.0)
+    ap.add_argument("--autonomy-s", type=float, default=40.0)
+    ap.add_argument("--out", type=Path, default=REPO / "docs")
+    args = ap.parse_args()
+
+    from playwright.sync_api import sync_playwright
+
+    from sim.scenes import make_scene
+
+    sc = make_scene(args.scene)
+    V = sc.surface_vertices
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--scene", args.scene, "--port", str(port)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    try:
+        url = None
+        while url is None:
+            line = proc.stdout.readline()
+            if not line:
+                raise SystemExit("server ended")
+            m = re.search(r"open (http://\S+)", line)
+            url = m.group(1) if m else None
+        with sync_playwright() as pw:
+            b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            page = b.new_page(viewport={"width": 1400, "height": 860})
+            page.goto(url)
+            page.wait_for_function(HAS_NODE, arg="/tissue", timeout=60_000)
+            page.wait_for_timeout(2000)
+            for k, xy in enumerate(args.points.split(";")):
+                xy = np.array([float(v) for v in xy.split(",")])
+                # the highest surface vertex near (x, y): visible from the camera above
+                near = np.where(np.linalg.norm(V[:, :2] - xy, axis=1) < 0.01)[0]
+                v = int(near[np.argmax(V[near, 2])])
+                (x, y), = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [v])])
+                page.mouse.click(x, y)
+                try:
+                    page.wait_for_function(HAS_NODE, arg=f"/goals/{k}", timeout=20_000)
+                except Exception:
+                    page.screenshot(path=str(args.out / "failed.png"))
+                    raise
+                scale = 0.1 * float(np.ptp(V, axis=0).max())
+                d = args.goal_dx_mm * 1e-3
+                (ax, ay), (bx, by) = page.evaluate(PROJECT, [f"/goals/{k}", [[0.55 * scale, 0, 0],
+                                                                             [0.55 * scale + d, 0, 0]]])  # fmt: skip
+                page.mouse.move(ax, ay)
+                page.mouse.down()
+                for i in range(1, 11):
+                    page.mouse.move(ax + (bx - ax) * i / 10, ay + (by - ay) * i / 10)
+                    page.wait_for_timeout(40)
+                page.mouse.up()
+                page.wait_for_timeout(800)
+            if args.autonomy_s > 0:
+                page.get_by_role("button", name="Start autonomy").click()
+                t0 = time.time()
+                while time.time() - t0 < args.autonomy_s and "converged" not in page.inner_text("body"):
+                    page.wait_for_timeout(1000)
+            _close_notifications(page)
+            page.wait_for_timeout(1000)
+            args.out.mkdir(exist_ok=True)
+            page.screenshot(path=str(args.out / f"screenshot_{args.scene}.png"))
+            page.get_by_text("Strain heatmap").click()
+            page.wait_for_timeout(3000)
+            _close_notifications(page)
+            page.screenshot(path=str(args.out / f"screenshot_{args.scene}_heatmap.png"))
+            b.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    print("wrote", args.out / f"screenshot_{args.scene}.png")
+
+
+if __name__ == "__main__":
+    main()
