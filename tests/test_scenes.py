@@ -8,8 +8,8 @@ import pytest
 import trimesh
 
 from assets import generate as gen
-from sim.io import load_mesh
-from sim.mesh import MeshError, barycentric, signed_volumes
+from sim.io import load_mesh, winding_number
+from sim.mesh import MeshError, barycentric, boundary_faces, closest_points_on_triangles, signed_volumes
 from sim.scenes import SCENE_NAMES, make_scene
 from sim.solver import XPBDSolver
 from sim.types import make_control, make_state
@@ -104,7 +104,15 @@ def test_liver_display_surface_is_embedded(scenes):
     np.testing.assert_allclose(rebuilt, s.surface_vertices, atol=1e-9)
     liver = _liver_nodes(s)
     assert np.all(np.isin(model.tets_np[tet], liver))  # embedded in the liver, not in the bed
-    assert w.min() > -1.0  # inside or just outside (within a cell) of its tet
+    liver_tets = np.all(np.isin(model.tets_np, liver), axis=1)
+    # inside its tet or just outside: the grid's cells (18 mm) stair-step around the smooth surface,
+    # measured up to 8.6 mm outside (min weight -0.48); the affine extension of the tet carries them
+    assert w.min() > -0.6
+    boundary = trimesh.Trimesh(model.rest_positions_np, boundary_faces(model.tets_np[liver_tets]), process=False)
+    outside = winding_number(s.surface_vertices, boundary) < 0.5
+    gap = np.linalg.norm(closest_points_on_triangles(s.surface_vertices[outside], boundary.triangles)
+                         - s.surface_vertices[outside], axis=1)  # fmt: skip
+    assert gap.max(initial=0.0) < 0.6 * gen.LIVER_CELL
 
 
 def test_liver_clamps(scenes):
