@@ -96,3 +96,32 @@ def test_cli_without_subcommand_serves_prints_url_and_records(tmp_path):
     assert url and not url[0].endswith(f":{busy}")
     meta = decode_recording(rec.read_bytes())
     assert meta["durationSeconds"] > 1.0 and any(m.get("name") == "/tissue" for _, m in meta["messages"])
+
+
+def test_display_interpolates_between_plant_states(app):
+    import dataclasses
+
+    s = app.session
+    a = s.step_once()
+    b = dataclasses.replace(a, version=a.version + 1, surface=a.surface + 0.01)
+    app._to = app._from = None
+    app._last_version = -1
+    app._interpolated(a, now=0.0)
+    app._interpolated(b, now=1.0)
+    app._interval = 0.8  # s between plant states (measured); the display takes 1.25 x that to follow
+    half = app._current(1.5)  # 0.5 s of 1.0 s
+    np.testing.assert_allclose(half.surface, a.surface + 0.005, atol=1e-9)
+    np.testing.assert_allclose(app._current(3.0).surface, b.surface)  # never beyond the newest state
+
+
+def test_dashed_triangle_and_heat_colours():
+    from app.scene_view import dashed_segments, strain_colours
+
+    tri = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.0, 0.1, 0]])
+    seg = dashed_segments(tri, dash=0.01)
+    lengths = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)
+    assert seg.shape[1:] == (2, 3) and np.all(lengths <= 0.011) and lengths.sum() < 0.6 * (0.2 + 0.1 * np.sqrt(2))
+    c = strain_colours(np.array([0.0, 0.1, 0.2, 5.0, np.nan]), limit=0.2)
+    assert c.shape == (5, 4) and c.dtype == np.uint8
+    np.testing.assert_array_equal(c[2], c[3])  # saturates at the limit
+    assert not np.array_equal(c[0], c[2])
