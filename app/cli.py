@@ -38,7 +38,14 @@ def main(argv: list[str] | None = None) -> None:
         except ModuleNotFoundError as e:
             if not e.name or not e.name.startswith("app."):
                 raise
-    result = tyro.extras.subcommand_cli_from_dict(available, args=argv, prog="tissue-mppi")
+    from sim.mesh import MeshError
+
+    try:
+        result = tyro.extras.subcommand_cli_from_dict(available, args=argv, prog="tissue-mppi")
+    except (MeshError, ValueError, FileNotFoundError) as e:
+        # bad input (a mesh, a scenario key, a value out of range): say what is wrong, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
     if isinstance(result, int):
         sys.exit(result)
 

@@ -9,12 +9,13 @@ Warp's kernel cache is set here, before Warp initialises: ``$TISSUE_MPPI_KERNEL_
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = logging.WARNING  # no init banner on every run
 wp.config.kernel_cache_dir = os.environ.get(
     "TISSUE_MPPI_KERNEL_CACHE", str(Path.home() / ".cache" / "tissue-mppi" / "warp")
 )
