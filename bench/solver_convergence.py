@@ -16,7 +16,9 @@ error against FEM, the gripper reaction force against FEM's (-sum K u over the g
 h^2 w |grad C|^2 / alpha of the deviatoric and hydrostatic constraints for a typical tet (the equilibrium of
 a truncated XPBD solve is that of a softer material with compliance about alpha + h^2 w |grad C|^2: when the
 ratio is >> 1 the effective material is set by masses and h, not by E and nu), and the effective Poisson
-ratio of a stretched bar (true nu 0.3 and 0.45) settled with the same settings.
+ratio of a stretched bar (true nu 0.3 and 0.45) settled with the same settings. ``vs plant``: distance to
+the fixed point of the plant's settings (control/plant.py: dt 0.1 s, 10 substeps, 10 iterations), relative
+to the plant's displacement norm: the model error a predictor with those settings starts from.
 Accuracy, not speed: the ``s`` column is the wall time only to say what each row costs on this machine.
 """
 
@@ -174,13 +176,15 @@ def main() -> None:
     console.print(t1)
 
     # ---------------------------------------------------------------- table 2: fixed-point bias
+    plant = (0.1, 10, 10)  # control/plant.py defaults (dt, substeps, iterations)
+    _, x_plant, _, _, _ = run(model, *plant, tol=1e-8, max_steps=300)
     configs = [(0.01, 10, 1), (0.01, 10, 2), (0.01, 4, 30), (0.01, 40, 2), (0.1, 10, 10), (0.1, 10, 2),
                (0.1, 2, 2), (0.1, 100, 1)]  # fmt: skip
     if args.quick:
         configs = configs[:3]
     t2 = Table(title="fixed point of XPBD (Gauss-Seidel) against FEM: equilibrium error and gripper force")
     for col in ("dt s", "substeps", "iters", "h s", "h^2w|dC|^2/a dev", "vol", "steps", "disp err", "in-plane err",
-                "force / FEM", "nu_eff (0.3)", "nu_eff (0.45)", "s"):  # fmt: skip
+                "vs plant", "force / FEM", "nu_eff (0.3)", "nu_eff (0.45)", "s"):  # fmt: skip
         t2.add_column(col, justify="right")
     for dt, sub, it in configs:
         h = dt / sub
@@ -199,6 +203,7 @@ def main() -> None:
             str(steps),
             f"{rel_err(x, rest, u_ref):.4f}",
             f"{inplane:.4f}",
+            f"{np.linalg.norm(x - x_plant) / np.linalg.norm(x_plant - rest):.4f}",
             f"{f[0] / f_ref[0]:.3f}",
             f"{nus[0]:.3f}",
             f"{nus[1]:.3f}",

@@ -44,7 +44,7 @@ def fem_displacement(
 
         @LinearForm
         def body_force(v, w):
-            return density * (g[0] * v.value[0] + g[1] * v.value[1] + g[2] * v.value[2])
+            return density * (g[0] * v[0] + g[1] * v[1] + g[2] * v[2])
 
         f = asm(body_force, basis)
     dirichlet_nodes = np.asarray(dirichlet_nodes, int)
