@@ -87,8 +87,8 @@ if [[ $TINY == 1 ]]; then
   MPPI_ARGS=(--rollouts 2 --reps 1)
   SIM_ARGS=(--worlds 2 --min-time 0.05 --min-reps 1 --max-reps 2 --schedule serial,fused)
   PYTEST_ARGS=(tests/test_gpu_path.py)
-  EXPERIMENT_REPEATS=1
-  SCENARIO_ARGS=(--max-iterations 2 --scenarios control/scenarios/patch_1.toml)
+  EXPERIMENT_REPEATS=1; PLAIN_REPEATS=0; SWEEP=(2 3); SWEEP_REPEATS=0; EXP_MAX_IT=2
+  SCENARIO_ARGS=(--max-iterations 2)
 else
   # schedule|modes: the predictor-only rows ("sim") for the baseline and the expected best only
   MPPI_RUNS=("parallel|mppi sim" "fused|mppi" "fused_shared|mppi sim" "fused_shared_fast|mppi" "fused_shared:64|mppi"
@@ -98,6 +98,7 @@ else
   # only the CUDA tests: the kit's warp has no CPU compiler (warp-clang) on the GPU machine
   PYTEST_ARGS=(tests/test_gpu_path.py -k on_cuda)
   SCENARIO_ARGS=()
+  PLAIN_REPEATS=${GPU_SESSION_PLAIN_REPEATS:-1}; SWEEP=(300 500 700); SWEEP_REPEATS=1
 fi
 
 # ---- 1. correctness on the device --------------------------------------------------------------
@@ -119,23 +120,70 @@ cp "$WORK"/mppi/bench_mppi.json "$WORK"/mppi/bench_mppi.md "$OUT"/ 2>/dev/null
 
 # ---- 3. the experiment on CUDA (accuracy must hold) ---------------------------------------------
 mkdir -p "$WORK/experiment"
+# With EXP_SCHEDULE set (only after the fused-vs-parallel tests passed on this device), every solver
+# that would take the CUDA default schedule takes the fused one instead: same physics and order, one
+# launch per control step (the liver plant: 1 launch instead of ~4700 per step). Said in the log.
 EXP_PY='
-import sys, tyro
+import os, sys, tyro
+label = os.environ.get("EXP_SCHEDULE", "")
+if label:
+    import warp as wp
+    import sim.solver as S
+    _init = S.XPBDSolver.__init__
+    def _init_fused(self, model, *args, schedule=None, **kw):
+        _init(self, model, *args, schedule=schedule, **kw)
+        if schedule is None and wp.get_device(model.device).is_cuda and self.method == "gauss_seidel":
+            self.schedule, self.fused_shared = "fused", label == "fused_shared"
+    S.XPBDSolver.__init__ = _init_fused
+    print(f"experiment: CUDA solvers use schedule {label} (session override of the default)", flush=True)
 from app.cmd_experiment import experiment_cmd
 sys.exit(tyro.cli(experiment_cmd) or 0)
 '
+EXP_SCHEDULE=""
+if [[ $DEVICE != cpu ]] && grep -qE "[0-9]+ passed" "$OUT/pytest.txt" && ! grep -qE "failed|error" "$OUT/pytest.txt"; then
+  EXP_SCHEDULE=${GPU_SESSION_EXPERIMENT_SCHEDULE-fused_shared}
+fi
+export EXP_SCHEDULE
+echo "experiment schedule override: '${EXP_SCHEDULE:-none (solver default)}'"
 if python3 -c "import app.cmd_experiment" 2>/dev/null; then
   help=$(python3 -c "$EXP_PY" --help 2>&1)
-  args=(--device "$DEVICE")
-  grep -q -- "--repeats" <<<"$help" && args+=(--repeats "$EXPERIMENT_REPEATS")
-  grep -q -- "--out" <<<"$help" && args+=(--out "$WORK/experiment")
-  grep -q -- "--scenes" <<<"$help" && args+=(--scenes patch liver)
-  step experiment "$(pct 75)" python3 -c "$EXP_PY" "${args[@]}" 2>&1 | tee "$WORK/experiment/experiment.log"
+  has() { grep -qE -- "$1([ ,]|\$)" <<<"$help"; }  # tyro writes "--flag TYPE" or "--flag, --no-flag"
+  # (a) the patch protocol: targets x seeds, the paper's rollout sweep; (b) the liver and the triangulation
+  # (the report is written at the end of each; every run is also logged as it finishes)
+  a=(--device "$DEVICE")
+  has --repeats && a+=(--repeats "$EXPERIMENT_REPEATS")
+  has --plain-repeats && a+=(--plain-repeats "$PLAIN_REPEATS")
+  has --rollout-sweep && a+=(--rollout-sweep "${SWEEP[@]}")
+  has --sweep-repeats && a+=(--sweep-repeats "$SWEEP_REPEATS")
+  has --max-iterations && [[ -n ${EXP_MAX_IT:-} ]] && a+=(--max-iterations "$EXP_MAX_IT")
+  has --no-liver && a+=(--no-liver)
+  has --no-triangulation && a+=(--no-triangulation)
+  has --out-dir && a+=(--out-dir "$WORK/experiment/patch")
+  step experiment_patch "$(pct 50)" python3 -c "$EXP_PY" "${a[@]}" 2>&1 | tee "$WORK/experiment/experiment.log"
+  if [[ $TINY != 1 ]]; then
+    # the liver protocol needs >= 1 patch seed: one, no plain runs, no sweep
+    b=(--device "$DEVICE" --repeats 1)
+    has --plain-repeats && b+=(--plain-repeats 0)
+    has --sweep-repeats && b+=(--sweep-repeats 0)
+    has --out-dir && b+=(--out-dir "$WORK/experiment/liver")
+    step experiment_liver "$(pct 75)" python3 -c "$EXP_PY" "${b[@]}" 2>&1 | tee -a "$WORK/experiment/experiment.log"
+  fi
 else
   # fallback: the shipped scenarios closed-loop on the device, a few seeds each
   echo "=== experiment: app.cmd_experiment does not exist; running the shipped scenarios instead"
-  step scenarios "$(pct 75)" python3 bench/scenarios_on_device.py --device "$DEVICE" --seeds "$EXPERIMENT_REPEATS" \
-    ${SCENARIO_ARGS[@]+"${SCENARIO_ARGS[@]}"} --out "$WORK/experiment" 2>&1 | tee "$WORK/experiment/experiment.log"
+  # the patch with several seeds first, then one seed of every other scene (the liver plant is slow on the
+  # parallel schedule: ~4700 launches per plant step)
+  shopt -s nullglob
+  patch=(control/scenarios/patch*.toml); others=(control/scenarios/*.toml); others=("${others[@]/control\/scenarios\/patch*/}")
+  others=($(printf '%s\n' "${others[@]}" | grep . || true))
+  if [[ $TINY == 1 ]]; then patch=(control/scenarios/patch_1.toml); others=(); fi
+  step scenarios_patch "$(pct 50)" python3 bench/scenarios_on_device.py --device "$DEVICE" --seeds "$EXPERIMENT_REPEATS" \
+    --scenarios "${patch[@]}" ${SCENARIO_ARGS[@]+"${SCENARIO_ARGS[@]}"} --out "$WORK/experiment/patch" 2>&1 \
+    | tee "$WORK/experiment/experiment.log"
+  if (( ${#others[@]} )); then
+    step scenarios_other "$(pct 60)" python3 bench/scenarios_on_device.py --device "$DEVICE" --seeds 1 \
+      --scenarios "${others[@]}" --out "$WORK/experiment/other" 2>&1 | tee -a "$WORK/experiment/experiment.log"
+  fi
 fi
 (cd "$WORK" && tar czf "$OUT/experiment.tar.gz" experiment) 2>/dev/null
 
