@@ -233,3 +233,49 @@ def test_large_stretch_is_stable_and_recovers_when_released():
     free, _ = _run(released, XPBDSolver(released, substeps=10, iterations=2), 150, state=free)
     # released elastic body returns to its rest shape (the energy's unique minimum with the clamp)
     assert np.abs(free.positions_np() - nodes).max() < 1e-3 * BAR_L
+
+
+# --------------------------------------------------------------------------------------------- attachments
+def test_soft_soft_attachment_ties_two_bars_into_one():
+    """Two bars [0, L/2] and [L/2, L], separate meshes, tied at x = L/2 by attachments (eq. 6): each node a of
+    bar A's end face is tied to the material point of bar B at the same place, sum_i alpha_i v_i = sum_i beta_i w_i.
+    Clamped at x = 0 and stretched at x = L, they must behave as one bar of length L."""
+    half_nodes, half_tets = _bar((5, 2, 2), BAR_L / 2, BAR_B, BAR_B)
+    nodes_b = half_nodes + [BAR_L / 2, 0.0, 0.0]
+    nodes = np.concatenate([half_nodes, nodes_b])
+    tets = np.concatenate([half_tets, half_tets + len(half_nodes)])
+    face = np.where(half_nodes[:, 0] > BAR_L / 2 - 1e-9)[0]  # bar A's end face
+    from sim.builder import Attachments
+    from sim.mesh import barycentric
+
+    tet_b, w_b = barycentric(half_nodes[face], nodes_b, half_tets)
+    att = Attachments(
+        nodes_a=np.repeat(face[:, None], 4, axis=1), weights_a=np.tile([1.0, 0, 0, 0], (len(face), 1)),
+        nodes_b=half_tets[tet_b] + len(half_nodes), weights_b=w_b,
+    )  # fmt: skip
+    common = dict(youngs_modulus=BAR_E, poisson_ratio=0.45, density=1000.0, damping=140.0, gravity=(0.0, 0.0, 0.0))
+
+    def stretch(nodes, tets, attachments=None):
+        fixed = np.where(nodes[:, 0] < 1e-9)[0]
+        end = np.where(nodes[:, 0] > BAR_L - 1e-9)[0]
+        grasp = Grasp(nodes=end, position=np.array([BAR_L, 0.0, 0.0]))
+        model = build_model(nodes, tets, fixed=fixed, grasps=[grasp], attachments=attachments, **common)
+        # 40 substeps: the interface nodes carry half the mass of the single bar's, and at 10 substeps the
+        # truncated solve's mass-dependent bias alone makes the forces differ by 3.6 % (0.35 % at 40)
+        solver = XPBDSolver(model, substeps=40, iterations=2)
+        state, _ = _run(model, solver, 40, target=[[BAR_L + BAR_STRETCH, 0.0, 0.0]])
+        return state.positions_np(), solver.compute_diagnostics(state)[1].numpy()[0, 0]
+
+    x_tied, f_tied = stretch(nodes, tets, att)
+    one_nodes, one_tets = _bar((10, 2, 2), BAR_L, BAR_B, BAR_B)
+    x_one, f_one = stretch(one_nodes, one_tets)
+    # eq. (6) holds: C = sum alpha_i v_i - sum beta_i w_i = 0
+    xb = np.einsum("pk,pkj->pj", w_b, x_tied[half_tets[tet_b] + len(half_nodes)])
+    assert np.abs(x_tied[face] - xb).max() < 1e-6
+    # same deformation as the single bar at the same material points, and the same gripper force
+    key = lambda p: np.round(p / 1e-4).astype(int).tolist()  # noqa: E731
+    one_at = {tuple(key(p)): i for i, p in enumerate(one_nodes)}
+    idx = np.array([one_at[tuple(key(p))] for p in nodes])
+    u_tied, u_one = x_tied - nodes, x_one - one_nodes
+    assert np.linalg.norm(u_tied - u_one[idx]) / np.linalg.norm(u_one[idx]) < 0.02
+    assert f_tied[0] == pytest.approx(f_one[0], rel=0.02)
