@@ -37,6 +37,7 @@ def sample_controls(
     noise_beta: float,
     rate_limit: float,
     zero_sample: int,
+    hold_world: int,
     rate_weight: float,
     smooth_weight: float,
     # Data in:
@@ -78,6 +79,8 @@ def sample_controls(
         u = nominal[t, g]
         v = wp.cw_mul(u + e, axis_mask)
         v = clamp_norm(v, rate_limit)
+        if m == hold_world:
+            v = wp.vec3()
         p_next = clamp_box(p + v, workspace_lo, workspace_hi)
         v = p_next - p
         eps[m, t, g] = v - u
@@ -89,6 +92,21 @@ def sample_controls(
     wp.atomic_add(cost, m, c)
 
 
+@wp.func
+def embedded_point(
+    tets: wp.array2d(dtype=int),
+    point_tet: wp.array(dtype=int),
+    point_weights: wp.array(dtype=wp.vec4),
+    x: wp.array2d(dtype=wp.vec3),
+    w: int,
+    p: int,
+) -> wp.vec3:
+    """y_p = sum_k beta_k x[w, tet_k] (barycentric), m."""
+    t = point_tet[p]
+    b = point_weights[p]
+    return x[w, tets[t, 0]] * b[0] + x[w, tets[t, 1]] * b[1] + x[w, tets[t, 2]] * b[2] + x[w, tets[t, 3]] * b[3]
+
+
 @wp.kernel
 def tracking_cost(
     # Model:
@@ -97,19 +115,67 @@ def tracking_cost(
     point_weights: wp.array(dtype=wp.vec4),
     # Params:
     weight: float,
+    hold_world: int,
     # Data in:
     goals: wp.array(dtype=wp.vec3),
     x: wp.array2d(dtype=wp.vec3),
+    y_plant: wp.array(dtype=wp.vec3),
     # Data out:
     cost: wp.array(dtype=float),
 ):
-    """J[m] += weight * |y_p - y*_p|^2 with y_p = sum_k beta_k x[tet_k] the embedded target point (eq. 1a)."""
+    """J[m] += weight * |y_p - y*_p|^2 with y_p = sum_k beta_k x[tet_k] the embedded target point (eq. 1a).
+
+    Drift correction (``hold_world`` >= 0): y_p <- y_plant,p + (y_p[m] - y_p[hold]), i.e. the predictor
+    supplies only the effect of the controls relative to holding still, and the plant's measured target
+    positions the baseline. This removes the predictor's free drift (gravity sag of a mismatched,
+    truncated-solve model, relaxation towards its own equilibrium) from every rollout alike.
+    """
     m, p = wp.tid()
-    t = point_tet[p]
-    b = point_weights[p]
-    y = x[m, tets[t, 0]] * b[0] + x[m, tets[t, 1]] * b[1] + x[m, tets[t, 2]] * b[2] + x[m, tets[t, 3]] * b[3]
+    y = embedded_point(tets, point_tet, point_weights, x, m, p)
+    if hold_world >= 0:
+        y = y_plant[p] + (y - embedded_point(tets, point_tet, point_weights, x, hold_world, p))
     d = y - goals[p]
     wp.atomic_add(cost, m, weight * wp.dot(d, d))
+
+
+@wp.kernel
+def world_peaks(
+    # Data in:
+    strain_now: wp.array2d(dtype=float),
+    force_now: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    strain_out: wp.array(dtype=float),
+    force_out: wp.array(dtype=float),
+):
+    """Per world: the worst tet's max principal strain and the largest gripper force (N) of this step."""
+    m = wp.tid()
+    s = wp.float32(-1.0e30)
+    for t in range(strain_now.shape[1]):
+        s = wp.max(s, strain_now[m, t])
+    f = wp.float32(0.0)
+    for g in range(force_now.shape[1]):
+        f = wp.max(f, wp.length(force_now[m, g]))
+    strain_out[m] = s
+    force_out[m] = f
+
+
+@wp.kernel
+def plant_peak(
+    # Data in:
+    strain: wp.array2d(dtype=float),
+    force: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    out: wp.array(dtype=float),
+):
+    """out = [the plant's (world 0) peak strain, largest gripper force (N)] now (one thread)."""
+    s = wp.float32(-1.0e30)
+    for t in range(strain.shape[1]):
+        s = wp.max(s, strain[0, t])
+    f = wp.float32(0.0)
+    for g in range(force.shape[1]):
+        f = wp.max(f, wp.length(force[0, g]))
+    out[0] = s
+    out[1] = f
 
 
 @wp.kernel
@@ -123,10 +189,12 @@ def safety_cost(
     force_weight: float,
     hard_penalty: float,
     record: int,
+    hold_world: int,
     # Data in:
-    strain_now: wp.array2d(dtype=float),
-    force_now: wp.array2d(dtype=wp.vec3),
+    step_strain: wp.array(dtype=float),
+    step_force: wp.array(dtype=float),
     strain_bias: wp.array(dtype=float),
+    plant_strain: wp.array(dtype=float),
     # Data in/out:
     peak_strain: wp.array(dtype=float),
     peak_force: wp.array(dtype=float),
@@ -139,18 +207,19 @@ def safety_cost(
     J[m] += w_s (max(0, s - s_soft) / s_lim)^2 + w_f (max(0, f - f_soft) / f_lim)^2, plus ``hard_penalty``
     (and the same quadratic growth) when s > s_lim or f > f_lim. ``peak_*`` track the horizon maxima.
     s is the predicted strain minus ``strain_bias[0]`` (the predictor's measured over-estimate, 0 when
-    not corrected). With ``record``, world 0's uncorrected s is written to ``recorded_strain[0]``.
+    not corrected). With ``record``, world 0's uncorrected s is written to ``recorded_strain[0]``. With
+    ``hold_world`` >= 0 (drift correction) s <- s_plant + max(0, s[m] - s[hold]): the strain the controls
+    add to the plant's, relative to holding still; the force f likewise.
     """
     m = wp.tid()
-    s = wp.float32(-1.0e30)
-    for t in range(strain_now.shape[1]):
-        s = wp.max(s, strain_now[m, t])
+    s = step_strain[m]
+    f = step_force[m]
     if record != 0 and m == 0:
         recorded_strain[0] = s
     s = s - strain_bias[0]
-    f = wp.float32(0.0)
-    for g in range(force_now.shape[1]):
-        f = wp.max(f, wp.length(force_now[m, g]))
+    if hold_world >= 0:
+        s = plant_strain[0] + wp.max(step_strain[m] - step_strain[hold_world], 0.0)
+        f = plant_strain[1] + wp.max(step_force[m] - step_force[hold_world], 0.0)
     peak_strain[m] = wp.max(peak_strain[m], s)
     peak_force[m] = wp.max(peak_force[m], f)
     c = wp.float32(0.0)
@@ -207,18 +276,17 @@ def integrate_goal_offset(
     offset: wp.array(dtype=wp.vec3),
     # Data out:
     goals_eff: wp.array(dtype=wp.vec3),
+    y_plant: wp.array(dtype=wp.vec3),
 ):
     """Integral action against model-plant mismatch, one thread per target p.
 
     The predictor's equilibrium differs from the plant's (softer material, truncated solve), which leaves
     a steady offset. With e = y*_p - y_p(plant): o_p <- o_p + gain e once |e| < radius, |o_p| <= cap; the
-    rollouts track y*_p + o_p. gain = 0 leaves the goals as they are.
+    rollouts track y*_p + o_p. gain = 0 leaves the goals as they are. Also writes the plant's y_p.
     """
     p = wp.tid()
-    t = point_tet[p]
-    b = point_weights[p]
-    x = x_plant
-    y = x[0, tets[t, 0]] * b[0] + x[0, tets[t, 1]] * b[1] + x[0, tets[t, 2]] * b[2] + x[0, tets[t, 3]] * b[3]
+    y = embedded_point(tets, point_tet, point_weights, x_plant, 0, p)
+    y_plant[p] = y
     e = goals[p] - y
     o = offset[p]
     if gain > 0.0 and wp.length(e) < radius:
@@ -233,6 +301,7 @@ def importance_weights(
     temperature: float,
     ess_target: float,
     adaptive: int,
+    skip_world: int,
     # Data in:
     cost: wp.array(dtype=float),
     # Data out:
@@ -246,6 +315,7 @@ def importance_weights(
     ``adaptive``, lambda is found by bisection (in log space) so that the effective sample size
     (sum w)^2 / sum w^2 equals ``ess_target`` (clamped to [1, M]): a temperature normalised by the cost
     spread. If no cost is finite, every weight is 0 (the update leaves the nominal sequence).
+    World ``skip_world`` (the drift correction's hold-still reference, -1: none) gets weight 0.
     stats: [J_min, J_mean (finite), lambda, ESS, number of non-finite costs, J_0].
     """
     num = cost.shape[0]
@@ -253,9 +323,12 @@ def importance_weights(
     jmax = wp.float32(-3.0e38)
     jsum = wp.float32(0.0)
     valid = wp.int32(0)
+    skipped = wp.int32(0)
     for m in range(num):
         j = cost[m]
-        if wp.isfinite(j) and j < 3.0e38:
+        if m == skip_world:
+            skipped = 1
+        elif wp.isfinite(j) and j < 3.0e38:
             valid += 1
             jsum += j
             jmin = wp.min(jmin, j)
@@ -273,7 +346,7 @@ def importance_weights(
             s2 = wp.float32(0.0)
             for m in range(num):
                 j = cost[m]
-                if wp.isfinite(j) and j < 3.0e38:
+                if m != skip_world and wp.isfinite(j) and j < 3.0e38:
                     q = wp.exp(-(j - jmin) / lt)
                     s1 += q
                     s2 += q * q
@@ -287,7 +360,7 @@ def importance_weights(
     for m in range(num):
         j = cost[m]
         q = wp.float32(0.0)
-        if valid > 0 and wp.isfinite(j) and j < 3.0e38:
+        if valid > 0 and m != skip_world and wp.isfinite(j) and j < 3.0e38:
             q = wp.exp(-(j - jmin) / lam)
         weights[m] = q
         total += q
@@ -301,7 +374,7 @@ def importance_weights(
     stats[3] = 0.0
     if total2 > 0.0:
         stats[3] = total * total / total2
-    stats[4] = float(num - valid)
+    stats[4] = float(num - valid - skipped)
     stats[5] = cost[0]
 
 

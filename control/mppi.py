@@ -50,6 +50,8 @@ class MPPIConfig:
     strain over-estimate (0: off; needs ``zero_sample``), see ``kernels.update_strain_bias``.
     integral_gain / _radius / _cap: integral action on the goals against the steady offset of a
     mismatched model (0: off), see ``kernels.integrate_goal_offset``.
+    drift_correction: the last rollout holds the grippers still; every rollout's targets, strain and force
+    are taken relative to it and added to the plant's measured values (removes the predictor's free drift).
     use_cuda_graph: capture the iteration (default: on CUDA).
     """
 
@@ -72,6 +74,7 @@ class MPPIConfig:
     gravity: bool = True
     strain_correction: float = 0.5
     integral_gain: float = 0.3
+    drift_correction: bool = True
     integral_radius: float = 0.006
     integral_cap: float = 0.006
     use_cuda_graph: bool | None = None
@@ -112,7 +115,7 @@ class MPPIConfig:
         zero-filled shift."""
         return dataclasses.replace(
             self, adaptive_temperature=False, noise_beta=0.0, zero_sample=False, shift_fill="zero",
-            strain_correction=0.0, integral_gain=0.0,
+            strain_correction=0.0, integral_gain=0.0, drift_correction=False,
         )
 
 
@@ -162,12 +165,17 @@ class MPPI:
         self._goals = wp.array(task.goals.astype(np.float32), dtype=wp.vec3, device=dev)
         self._goals_eff = wp.array(task.goals.astype(np.float32), dtype=wp.vec3, device=dev)
         self._goal_offset = wp.zeros(task.num_points, dtype=wp.vec3, device=dev)
+        self._y_plant = wp.zeros(task.num_points, dtype=wp.vec3, device=dev)
+        self._step_strain = wp.zeros(M, dtype=float, device=dev)
+        self._step_force = wp.zeros(M, dtype=float, device=dev)
+        self._plant_strain = wp.zeros(2, dtype=float, device=dev)  # [peak strain, peak gripper force N]
         # branches settled here
         self._adaptive = int(cfg.adaptive_temperature)
         self._zero_sample = int(cfg.zero_sample)
         self._fill_last = int(cfg.shift_fill == "last")
         self._ess_target = float(cfg.ess_fraction * M)
-        self._correct_strain = cfg.safety and cfg.zero_sample and cfg.strain_correction > 0
+        self._hold = M - 1 if cfg.drift_correction else -1
+        self._correct_strain = cfg.safety and cfg.zero_sample and cfg.strain_correction > 0 and self._hold < 0
         w = task.weights
         self._strain_soft = float(task.strain_margin * task.strain_limit)
         finite_force = np.isfinite(task.force_limit)
@@ -257,8 +265,12 @@ class MPPI:
             K.integrate_goal_offset, dim=P,
             inputs=[self.model.tets, self._point_tet, self._point_weights, float(cfg.integral_gain),
                     float(cfg.integral_radius), float(cfg.integral_cap), self._goals, plant_state.positions],
-            outputs=[self._goal_offset, self._goals_eff], device=dev,
+            outputs=[self._goal_offset, self._goals_eff, self._y_plant], device=dev,
         )  # fmt: skip
+        if self._hold >= 0 and cfg.safety:
+            plant_strain, plant_force = self.solver.compute_diagnostics(plant_state)
+            wp.launch(K.plant_peak, dim=1, inputs=[plant_strain, plant_force], outputs=[self._plant_strain],
+                      device=dev)  # fmt: skip
         if self._correct_strain:
             plant_strain, _ = self.solver.compute_diagnostics(plant_state)
             wp.launch(
@@ -269,7 +281,7 @@ class MPPI:
         wp.launch(
             K.sample_controls, dim=(M, G),
             inputs=[self._lo, self._hi, self._axis_mask, int(cfg.seed), float(cfg.noise_std), float(cfg.noise_beta),
-                    float(cfg.rate_limit), self._zero_sample, float(w.control_rate), float(w.smoothness),
+                    float(cfg.rate_limit), self._zero_sample, self._hold, float(w.control_rate), float(w.smoothness),
                     self._counter, self._nominal, self._last_control, plant_state.gripper_positions],
             outputs=[self._eps, self._targets, self._cost], device=dev,
         )  # fmt: skip
@@ -278,21 +290,24 @@ class MPPI:
             weight = w.tracking + (w.terminal if t == H - 1 else 0.0)
             wp.launch(
                 K.tracking_cost, dim=(M, P),
-                inputs=[self.model.tets, self._point_tet, self._point_weights, float(weight), self._goals_eff,
-                        self.state.positions], outputs=[self._cost], device=dev,
+                inputs=[self.model.tets, self._point_tet, self._point_weights, float(weight), self._hold,
+                        self._goals_eff, self.state.positions, self._y_plant], outputs=[self._cost], device=dev,
             )  # fmt: skip
             if cfg.safety:
                 strain, force = self.solver.compute_diagnostics(self.state)
+                wp.launch(K.world_peaks, dim=M, inputs=[strain, force], outputs=[self._step_strain, self._step_force],
+                          device=dev)  # fmt: skip
                 wp.launch(
                     K.safety_cost, dim=M,
                     inputs=[self._strain_soft, float(task.strain_limit), float(w.strain), self._force_soft,
                             self._force_limit, self._force_weight, float(w.hard_penalty),
-                            int(self._correct_strain and t == 0), strain, force, self._strain_bias],
+                            int(self._correct_strain and t == 0), self._hold, self._step_strain, self._step_force,
+                            self._strain_bias, self._plant_strain],
                     outputs=[self._peak_strain, self._peak_force, self._cost, self._predicted_strain], device=dev,
                 )  # fmt: skip
         wp.launch(
             K.importance_weights, dim=1,
-            inputs=[float(cfg.temperature), self._ess_target, self._adaptive, self._cost],
+            inputs=[float(cfg.temperature), self._ess_target, self._adaptive, self._hold, self._cost],
             outputs=[self._weights, self._stats], device=dev,
         )  # fmt: skip
         wp.launch(

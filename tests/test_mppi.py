@@ -39,11 +39,12 @@ def _make(scene, plant, **overrides) -> MPPI:
     return MPPI(scene, _task(scene, plant), cfg)
 
 
-def _weights(costs, temperature=1.0, adaptive=0, ess=4.0):
+def _weights(costs, temperature=1.0, adaptive=0, ess=4.0, skip=-1):
     cost = wp.array(np.asarray(costs, np.float32), dtype=float, device="cpu")
     w = wp.zeros(len(costs), dtype=float, device="cpu")
     stats = wp.zeros(8, dtype=float, device="cpu")
-    wp.launch(K.importance_weights, dim=1, inputs=[temperature, ess, adaptive, cost], outputs=[w, stats], device="cpu")
+    wp.launch(K.importance_weights, dim=1, inputs=[temperature, ess, adaptive, skip, cost], outputs=[w, stats],
+              device="cpu")  # fmt: skip
     return w.numpy().astype(np.float64), stats.numpy()
 
 
@@ -91,6 +92,12 @@ def test_adaptive_temperature_hits_ess_target():
     w, stats = _weights(costs, adaptive=1, ess=8.0)
     assert 1.0 / np.sum(w**2) == pytest.approx(8.0, rel=0.02)
     assert stats[3] == pytest.approx(8.0, rel=0.02)
+
+
+def test_hold_world_gets_no_weight():
+    w, stats = _weights([5.0, 1.0, 3.0], adaptive=1, skip=1)
+    assert w[1] == 0 and w.sum() == pytest.approx(1.0, abs=1e-6) and w[2] > w[0]
+    assert stats[4] == 0 and stats[0] == pytest.approx(3.0)
 
 
 def test_no_finite_cost_leaves_weights_zero():
