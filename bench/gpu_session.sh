@@ -222,8 +222,8 @@ if j.exists():
         keys = list(dict.fromkeys((r["scene"], r["rollouts"]) for r in rows if r["mode"] == mode and not r["error"]))
         if not keys:
             continue
-        print(f"| {mode}: scene | M | " + " | ".join(scheds) + " | capture ms (best) |")
-        print("|---|---|" + "---|" * (len(scheds) + 1))
+        print(f"| {mode}: scene | M | " + " | ".join(scheds) + " | capture ms (best) | paper ms (PhysX GPU) |")
+        print("|---|---|" + "---|" * (len(scheds) + 2))
         for scene, M in keys:
             cell, best = [], None
             for sc in scheds:
@@ -235,7 +235,9 @@ if j.exists():
             frac = best["fraction_of_fp32"]
             cap = best["capture_s"]
             cell[scheds.index(best["schedule"])] += "" if frac != frac else f" [{100 * frac:.1f}%]"
-            print(f"| {scene} | {M} | " + " | ".join(cell) + " | " + ("-" if cap != cap else f"{cap * 1e3:.0f}") + " |")
+            paper = {300: "590", 500: "1290", 700: "2250"}.get(M, "") if mode == "mppi" else ""
+            print(f"| {scene} | {M} | " + " | ".join(cell) + " | " + ("-" if cap != cap else f"{cap * 1e3:.0f}")
+                  + f" | {paper} |")
 regs = work / "regs.md"
 if regs.exists():
     lines = regs.read_text().splitlines()
