@@ -279,3 +279,24 @@ def test_soft_soft_attachment_ties_two_bars_into_one():
     u_tied, u_one = x_tied - nodes, x_one - one_nodes
     assert np.linalg.norm(u_tied - u_one[idx]) / np.linalg.norm(u_one[idx]) < 0.02
     assert f_tied[0] == pytest.approx(f_one[0], rel=0.02)
+
+
+# --------------------------------------------------------------------------------------------- support
+def test_block_on_frictionless_support_carries_its_weight():
+    """A 2 x 2 x 2 cm block (E 20 kPa, nu 0.3) standing free on the frictionless support z = 0 under gravity."""
+    H, E, rho, g = 0.02, 2e4, 1000.0, 9.81
+    nodes, tets = grid_tet_mesh((2, 2, 4), [-0.01, -0.01, 0.0], [0.01, 0.01, H])
+    model = build_model(nodes, tets, youngs_modulus=E, poisson_ratio=0.3, density=rho, damping=200.0,
+                        gravity=(0.0, 0.0, -g), support_height=0.0)  # fmt: skip
+    # c = 4.5 m/s over 5 mm elements: 40 substeps (h = 0.25 ms). (At 10 substeps the truncated solve is 26 %
+    # too soft; at 160, h^2 g = 4e-8 m is a few float32 ulps of the positions and the sag comes out 2 % short.)
+    state, _ = _run(model, XPBDSolver(model, substeps=40, iterations=2), 40)
+    x = state.positions_np()
+    top = nodes[:, 2] > H - 1e-9
+    assert x[:, 2].min() >= -1e-7  # never through the support
+    assert np.abs(x[nodes[:, 2] < 1e-9, 2]).max() < 1e-6  # the base stays on it: contact carries the weight
+    # free column under its own weight, sigma_zz = -rho g (H - z): u_top = -rho g H^2 / (2 E)
+    w_top = -(x[top, 2] - H).mean()
+    assert w_top == pytest.approx(rho * g * H * H / (2 * E), rel=0.05)
+    # frictionless: nothing holds the block laterally, and nothing pushes it either (only Poisson spreading)
+    assert np.abs(x[:, :2] - nodes[:, :2]).max() < 1e-4
