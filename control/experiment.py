@@ -149,8 +149,9 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
         f"Controller (CPU defaults, `MPPIConfig()`): M = {cfg.get('rollouts')}, Np = {cfg.get('horizon')}, "
         f"control step {cfg.get('dt')} s, rate limit {1e3 * cfg.get('rate_limit', 0):.1f} mm/step, noise "
         f"{1e3 * cfg.get('noise_std', 0):.1f} mm/step with AR(1) correlation {cfg.get('noise_beta')}, adaptive "
-        f"temperature (ESS = {cfg.get('ess_fraction')} M), nominal sequence in the batch, strain-bias correction "
-        f"{cfg.get('strain_correction')}, integral gain {cfg.get('integral_gain')}; predictor XPBD "
+        f"temperature (ESS = {cfg.get('ess_fraction')} M), nominal sequence in the batch, drift correction "
+        f"(hold-still reference rollout) {cfg.get('drift_correction')}, integral gain {cfg.get('integral_gain')}; "
+        f"predictor XPBD "
         f"{cfg.get('substeps')} substeps x {cfg.get('iterations')} iterations with E = "
         f"{cfg.get('stiffness_scale')} x plant E (model-plant mismatch); plant 10 x 10.",
         "",
@@ -182,7 +183,7 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
             "",
             "Plain: i.i.d. noise, fixed temperature lambda = "
             f"{results['patch_plain'][0].config.get('temperature')}, no nominal sample, zero-filled shift, no "
-            "strain-bias correction, no integral action.",
+            "drift correction, no integral action (same cost, budget, predictor and plant).",
             "",
             HEADER,
             _row("plain", sp),
