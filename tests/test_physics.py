@@ -59,7 +59,9 @@ def _stretched_bar(nu: float):
         nodes, tets, youngs_modulus=BAR_E, poisson_ratio=nu, density=1000.0, damping=140.0, fixed=fixed,
         grasps=[Grasp(nodes=end, position=np.array([BAR_L, 0.0, 0.0]))], gravity=(0.0, 0.0, 0.0),
     )  # fmt: skip
-    # c = sqrt(E / rho) = 4.5 m/s, element 10 mm: substep h = 1 ms keeps h^2 w |grad C|^2 < alpha / 5
+    # c = sqrt(E / rho) = 4.5 m/s over 10 mm elements, substep h = 1 ms: the deviatoric constraints are soft per
+    # substep (h^2 w |grad C|^2 / alpha ~ 0.1) and the truncation bias on nu is ~2 % (bench/solver_convergence.py:
+    # nu_eff = 0.307 for nu = 0.3 here, 0.299 at 40 substeps, 0.332 with settle's 4 x 30)
     solver = XPBDSolver(model, substeps=10, iterations=2)
     state, motion = _run(model, solver, 40, target=[[BAR_L + BAR_STRETCH, 0.0, 0.0]])
     return model, solver, state, motion
