@@ -54,8 +54,12 @@ def settle(
     """Move each gripper by its offset (G, 3) m over ``ramp_steps`` steps, then step until the largest
     node motion in one step is below ``tolerance`` (m) or ``max_steps`` is reached.
 
-    The solver runs many iterations per substep so that each implicit step is converged and the
-    fixed point is the elastic equilibrium (not the softened one of a truncated XPBD solve).
+    The solver runs many iterations per substep to bring the fixed point close to the elastic
+    equilibrium; it is not exact: a truncated XPBD solve converges to a softer material's equilibrium
+    (compliance about alpha + h^2 w |grad C|^2). Measured on the patch (0.5 mm pull, no gravity;
+    bench/solver_convergence.py): 3.6 % from P1 FEM in displacement norm (2.4 % in-plane), gripper
+    force 9 % low; a bar's effective Poisson ratio 0.332 for nu = 0.3. More substeps (16 x 8 at the
+    same cost: 1.05 %) are closer, but their float32 jitter (~4e-7 m per step) never meets ``tolerance``.
     """
     if youngs_modulus is not None:
         scene = scene.with_material(youngs_modulus=float(youngs_modulus))
