@@ -235,3 +235,22 @@ def test_task_refuses_far_point(scene, plant):
 def test_cuda_graph_needs_cuda(scene, plant):
     with pytest.raises(ValueError, match="CUDA"):
         _make(scene, plant, use_cuda_graph=True)
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="needs CUDA")
+def test_cuda_graph_replay_matches_eager_on_cuda():
+    scene = make_scene("patch")
+    plant = Plant(scene, device="cuda")
+
+    def run(graph):
+        plant.reset()
+        task = _task(scene, plant)
+        m = MPPI(scene, task, MPPIConfig(rollouts=16, horizon=3, seed=2, use_cuda_graph=graph), device="cuda")
+        out = []
+        for _ in range(4):
+            cmd = m.command(plant.state)
+            plant.step(cmd)
+            out.append(cmd)
+        return np.stack(out)
+
+    np.testing.assert_allclose(run(True), run(False), atol=1e-6)
