@@ -19,6 +19,9 @@ ratio is >> 1 the effective material is set by masses and h, not by E and nu), a
 ratio of a stretched bar (true nu 0.3 and 0.45) settled with the same settings. ``vs plant``: distance to
 the fixed point of the plant's settings (control/plant.py: dt 0.1 s, 10 substeps, 10 iterations), relative
 to the plant's displacement norm: the model error a predictor with those settings starts from.
+
+Table 3 (float32): positions are stored absolute in float32, so when the per-substep gravity increment
+h^2 g comes within a few ulp of |z| the sag is quantised: a block's sag against substeps and height.
 Accuracy, not speed: the ``s`` column is the wall time only to say what each row costs on this machine.
 """
 
@@ -210,6 +213,33 @@ def main() -> None:
             f"{time.perf_counter() - t0:.1f}",
         )
     console.print(t2)
+
+    # ---------------------------------------------------------------- table 3: float32 quantisation
+    t3 = Table(title="float32 positions: sag of a free 2 cm block on the support / rho g H^2 / (2E) (P1 FEM: 0.983)")
+    for col in ("block base z m", "substeps", "h^2 g m", "ulp(z) m", "sag ratio"):
+        t3.add_column(col, justify="right")
+    for z0 in (0.0, 0.5):
+        for sub in (40, 160):
+            ratio = block_sag(z0, sub)
+            h = 0.01 / sub
+            ulp = float(np.spacing(np.float32(z0 + 0.02)))
+            t3.add_row(f"{z0:g}", str(sub), f"{h * h * 9.81:.2e}", f"{ulp:.2e}", f"{ratio:.3f}")
+    console.print(t3)
+
+
+def block_sag(z0: float, substeps: int) -> float:
+    """Top sag of a 2 x 2 x 2 cm block (E 20 kPa, nu 0.3, rho 1000) on a frictionless support at z0, over the
+    free-column value rho g H^2 / (2E), after 0.4 s at dt 0.01 s with ``substeps`` x 2 iterations."""
+    H, E, rho, g = 0.02, 2e4, 1000.0, 9.81
+    nodes, tets = grid_tet_mesh((2, 2, 4), [-0.01, -0.01, z0], [0.01, 0.01, z0 + H])
+    model = build_model(nodes, tets, youngs_modulus=E, poisson_ratio=0.3, density=rho, damping=200.0,
+                        gravity=(0, 0, -g), support_height=z0)  # fmt: skip
+    solver = XPBDSolver(model, substeps=substeps, iterations=2)
+    state = make_state(model)
+    for _ in range(40):
+        solver.step(state, state, None, 0.01)
+    top = nodes[:, 2] > z0 + H - 1e-9
+    return float(-(state.positions_np()[top, 2] - z0 - H).mean() / (rho * g * H * H / (2 * E)))
 
 
 if __name__ == "__main__":
