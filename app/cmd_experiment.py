@@ -13,8 +13,8 @@ def experiment_cmd(
     plain_repeats: int = 3,
     rollout_sweep: list[int] = [16, 32, 64],  # noqa: B006
     sweep_repeats: int = 2,
-    no_liver: bool = False,
-    no_triangulation: bool = False,
+    liver: bool = True,
+    triangulation: bool = True,
 ) -> int:
     """Run the patch targets x REPEATS seeds (improved and plain MPPI), a rollout sweep, the 4 liver
     configurations and the triangulation; write OUT_DIR/README.md (tables beside the paper's numbers,
@@ -28,8 +28,8 @@ def experiment_cmd(
         plain_repeats: seeds per patch target for plain MPPI (eqs. 11-14); 0 skips.
         rollout_sweep: values of M for the sweep (paper: 300 500 700, affordable on a GPU).
         sweep_repeats: seeds per patch target and M.
-        no_liver: skip the liver configurations.
-        no_triangulation: skip the triangulation.
+        liver: run the liver configurations (--no-liver skips them).
+        triangulation: run the triangulation (--no-triangulation skips it).
     """
     from control.experiment import Protocol, run_experiment
 
@@ -37,7 +37,7 @@ def experiment_cmd(
         raise SystemExit("error: --repeats must be >= 1, --plain-repeats / --sweep-repeats >= 0, --rollout-sweep >= 2")
     p = Protocol(repeats=repeats, device=device, max_iterations=max_iterations, plain_repeats=plain_repeats,
                  rollout_sweep=list(rollout_sweep) if sweep_repeats else [], sweep_repeats=sweep_repeats,
-                 liver=not no_liver, triangulation=not no_triangulation)  # fmt: skip
+                 liver=liver, triangulation=triangulation)  # fmt: skip
     report = run_experiment(p, Path(out_dir), log=lambda s: print(s, flush=True))
     print(f"wrote {report}")
     return 0

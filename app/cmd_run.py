@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Annotated
 
 import tyro
 
 
 def run_cmd(
-    scenario: tyro.conf.Positional[str],
+    scenario: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SCENARIO")],
     out: Path = Path("result.json"),
     device: str | None = None,
     rollouts: int | None = None,
