@@ -135,7 +135,7 @@ class SceneView:
             self._handles[f"gripper{g}"] = gizmo
             self._bind_gripper(gizmo, g)
         self._handles["links"] = api.add_line_segments(
-            "/links", points=np.zeros((1, 2, 3), np.float32), colors=GOAL, thickness=0.25 * self.marker_radius,
+            "/links", points=np.zeros((1, 2, 3), np.float32), colors=GOAL, thickness=0.35 * self.marker_radius,
             visible=False,
         )  # fmt: skip
         if sc.name == "triangulation":
@@ -184,7 +184,7 @@ class SceneView:
                 f"/goals/{k}", scale=5 * self.marker_radius, disable_rotations=True,
                 active_axes=(True, True, not planar), position=tuple(snap.goals[k]), depth_test=False,
             )  # fmt: skip
-            api.add_icosphere(f"/goals/{k}/marker", radius=self.marker_radius, color=GOAL)
+            api.add_icosphere(f"/goals/{k}/marker", radius=1.3 * self.marker_radius, color=GOAL)
             self._bind_goal(gizmo, k)
             self._target_nodes.append((dot, gizmo))
         self._target_key = snap.target_vertices + (len(snap.targets),)

@@ -87,7 +87,7 @@ class Snapshot:
     scene_version: int  # bumps when the mesh / grippers / scene change (rebuild the scene graph)
     time_s: float
     surface: np.ndarray  # (V, 3) m deformed display surface
-    vertex_strain: np.ndarray  # (V,) max principal strain of the tet holding each vertex
+    vertex_strain: np.ndarray  # (V,) max principal strain, averaged onto nodes and interpolated to vertices
     grippers: np.ndarray  # (G, 3) m
     targets: np.ndarray  # (K, 3) m current target positions
     goals: np.ndarray  # (K, 3) m
@@ -364,6 +364,7 @@ class Session:
                 t.tet, t.weights = int(surf_tet[t.vertex]), surf_w[t.vertex].copy()
             self.scene, self.plant = scene, plant
             self._surf_tet, self._surf_w, self._vertex_clamped = surf_tet, surf_w, clamped
+            self._node_count = None
             self._targets = targets
             self._grip_goal = [p.copy() for p in plant.gripper_positions()]
             self._mode = "idle"
@@ -507,7 +508,7 @@ class Session:
             self._version += 1
             self.snapshot = Snapshot(
                 version=self._version, scene_version=self._scene_version, time_s=self._time,
-                surface=surface, vertex_strain=strain[self._surf_tet], grippers=self.plant.gripper_positions(),
+                surface=surface, vertex_strain=self._vertex_strain(strain), grippers=self.plant.gripper_positions(),
                 targets=y, goals=np.stack([t.goal for t in targets]) if K else np.zeros((0, 3)),
                 target_vertices=tuple(t.vertex for t in targets), errors_mm=err, mode=self._mode,
                 iteration=self._iteration, ms_per_iteration=self._iter_ms, control_hz=self._hz,
@@ -518,6 +519,15 @@ class Session:
                 history_cmd_mm=np.array([h[2] for h in hist]).reshape(len(hist), G, 3) * 1e3,
                 settings=self.settings,
             )  # fmt: skip
+
+    def _vertex_strain(self, tet_strain: np.ndarray) -> np.ndarray:
+        """(V,) display strain: per-tet strain averaged onto nodes, then interpolated (a smooth heatmap)."""
+        tets = self.plant.model.tets_np
+        if self._node_count is None:
+            self._node_count = np.maximum(np.bincount(tets.ravel(), minlength=self.plant.model.num_nodes), 1)
+        node = np.bincount(tets.ravel(), weights=np.repeat(tet_strain, 4), minlength=len(self._node_count))
+        node /= self._node_count
+        return np.einsum("vk,vk->v", self._surf_w, node[tets[self._surf_tet]])
 
     def _blow_up(self, why: str) -> None:
         with self._lock:
