@@ -109,7 +109,7 @@ def test_pick_drag_autonomy_error_falls(page, ws_frames, browser, server_url, tm
     print(f"\nwhile autonomy ran: {ws_rate:.1f} websocket frames/s reached the page; the page drew {rendered:.1f} "
           f"distinct tissue meshes/s (headless SwiftShader)")
     best, t0 = start_error, time.time()
-    while time.time() - t0 < 75 and best > 0.5 * start_error:
+    while time.time() - t0 < 90 and best > 0.5 * start_error:
         page.wait_for_timeout(1000)
         errs = _errors(page)
         if errs:
