@@ -14,6 +14,7 @@ def experiment_cmd(
     rollout_sweep: list[int] = [16, 32, 64],  # noqa: B006
     sweep_repeats: int = 2,
     liver: bool = True,
+    liver_plain: bool = True,
     triangulation: bool = True,
 ) -> int:
     """Run the patch targets x REPEATS seeds (improved and plain MPPI), a rollout sweep, the 4 liver
@@ -29,6 +30,7 @@ def experiment_cmd(
         rollout_sweep: values of M for the sweep (paper: 300 500 700, affordable on a GPU).
         sweep_repeats: seeds per patch target and M.
         liver: run the liver configurations (--no-liver skips them).
+        liver_plain: also run the liver configurations with plain MPPI (60 iterations at most).
         triangulation: run the triangulation (--no-triangulation skips it).
     """
     from control.experiment import Protocol, run_experiment
@@ -37,7 +39,7 @@ def experiment_cmd(
         raise SystemExit("error: --repeats must be >= 1, --plain-repeats / --sweep-repeats >= 0, --rollout-sweep >= 2")
     p = Protocol(repeats=repeats, device=device, max_iterations=max_iterations, plain_repeats=plain_repeats,
                  rollout_sweep=list(rollout_sweep) if sweep_repeats else [], sweep_repeats=sweep_repeats,
-                 liver=liver, triangulation=triangulation)  # fmt: skip
+                 liver=liver, liver_plain=liver_plain, triangulation=triangulation)  # fmt: skip
     report = run_experiment(p, Path(out_dir), log=lambda s: print(s, flush=True))
     print(f"wrote {report}")
     return 0

@@ -37,6 +37,7 @@ class Protocol:
     rollout_sweep: list[int] = field(default_factory=lambda: [16, 32, 64])
     sweep_repeats: int = 2
     liver: bool = True
+    liver_plain: bool = True
     triangulation: bool = True
 
 
@@ -61,6 +62,8 @@ def run_protocol(p: Protocol, log: Callable[[str], None] = print) -> dict[str, l
         out[f"sweep_{m}"] = [_run(n, log, seed=s, rollouts=m, **common) for n in PATCH for s in range(p.sweep_repeats)]
     if p.liver:
         out["liver"] = [_run(n, log, seed=0, device=p.device) for n in LIVER]
+    if p.liver_plain:
+        out["liver_plain"] = [_run(n, log, seed=0, device=p.device, variant="plain", max_iterations=60) for n in LIVER]
     if p.triangulation:
         out["triangulation"] = [_run("triangulation", log, seed=0, device=p.device)]
     return out
@@ -131,6 +134,34 @@ def plot_errors(rs: list[RunResult], path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+
+
+def liver_sections(results: dict[str, list[RunResult]], out_dir: Path) -> list[str]:
+    """Tables (one row per run) and error plots of the liver (improved, plain) and triangulation runs."""
+    lines = []
+    sections = (("liver", "Liver: 4 configurations", "liver"),
+                ("liver_plain", "Liver: plain MPPI (eqs. 11-14), same configurations", "liver"),
+                ("triangulation", "Triangulation", "triangulation"))  # fmt: skip
+    for key, title, paper in sections:
+        if not results.get(key):
+            continue
+        lines += [
+            f"## {title}",
+            "",
+            "| scenario | initial error mm | final error mm | success | iterations | wall s | s per iteration |"
+            " plant peak strain (limit) | peak force N |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in results[key]:
+            lines.append(
+                f"| {Path(r.scenario).stem} | {', '.join(f'{e:.1f}' for e in r.initial_error_mm)} | "
+                f"{', '.join(f'{e:.2f}' for e in r.final_error_mm)} | {'yes' if r.success else 'NO'} | {r.iterations}"
+                f" | {r.wall_time_s:.1f} | {r.time_per_iteration_s:.3f} | {r.peak_strain:.3f} ({r.strain_limit:g}) |"
+                f" {r.peak_gripper_force_n:.2f} |"
+            )  # fmt: skip
+        lines += ["", f"Paper: {PAPER[paper]}.", "", f"![{key}]({key}_errors.png)", ""]
+        plot_errors(results[key], out_dir / f"{key}_errors.png", title)
+    return lines
 
 
 def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path, elapsed_s: float,
@@ -206,25 +237,7 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
         for m, (rate, it, t) in PAPER["sweep"].items():
             lines.append(f"| {m} (paper, GPU) | {rate} | {it} | {t} | paper |")
         lines.append("")
-    for key, title in (("liver", "Liver: 4 configurations"), ("triangulation", "Triangulation")):
-        if not results.get(key):
-            continue
-        lines += [
-            f"## {title}",
-            "",
-            "| scenario | initial error mm | final error mm | success | iterations | wall s | s per iteration |"
-            " plant peak strain (limit) | peak force N |",
-            "|---|---|---|---|---|---|---|---|---|",
-        ]
-        for r in results[key]:
-            lines.append(
-                f"| {Path(r.scenario).stem} | {', '.join(f'{e:.1f}' for e in r.initial_error_mm)} | "
-                f"{', '.join(f'{e:.2f}' for e in r.final_error_mm)} | {'yes' if r.success else 'NO'} | {r.iterations}"
-                f" | {r.wall_time_s:.1f} | {r.time_per_iteration_s:.3f} | {r.peak_strain:.3f} ({r.strain_limit:g}) |"
-                f" {r.peak_gripper_force_n:.2f} |"
-            )  # fmt: skip
-        lines += ["", f"Paper: {PAPER[key]}.", "", f"![{key}]({key}_errors.png)", ""]
-        plot_errors(results[key], out_dir / f"{key}_errors.png", title)
+    lines += liver_sections(results, out_dir)
     lines += [
         "## Notes",
         "",
@@ -238,7 +251,7 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
     ]
     report = out_dir / "README.md"
     report.write_text("\n".join(lines) + "\n")
-    summary = {k: [{key: v for key, v in r.to_json().items() if key not in ("gripper_mm", "config")} for r in rs]
+    summary = {k: [{key: v for key, v in r.to_json().items() if key != "gripper_mm"} for r in rs]
                for k, rs in results.items()}  # fmt: skip
     (out_dir / "runs.json").write_text(json.dumps(summary))
     return report
