@@ -215,7 +215,7 @@ def main() -> None:
     console.print(t2)
 
     # ---------------------------------------------------------------- table 3: float32 quantisation
-    t3 = Table(title="float32 positions: sag of a free 2 cm block on the support / rho g H^2 / (2E) (P1 FEM: 0.983)")
+    t3 = Table(title="float32: block sag / (rho g H^2 / 2E); P1 FEM 0.983")
     for col in ("block base z m", "substeps", "h^2 g m", "ulp(z) m", "sag ratio"):
         t3.add_column(col, justify="right")
     for z0 in (0.0, 0.5):
