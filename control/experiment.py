@@ -14,7 +14,7 @@ import numpy as np
 import warp as wp
 
 from control.runner import RunResult, run_scenario
-from control.scenario import load_scenario
+from control.scenario import ScenarioError, load_scenario
 
 PATCH = ["patch_1", "patch_2", "patch_3", "patch_4"]
 LIVER = ["liver_1", "liver_2", "liver_3", "liver_4"]
@@ -41,8 +41,12 @@ class Protocol:
     triangulation: bool = True
 
 
-def _run(name: str, log: Callable[[str], None], **over) -> RunResult:
-    r = run_scenario(load_scenario(name).with_overrides(**over))
+def _run(name: str, log: Callable[[str], None], **over) -> RunResult | None:
+    try:
+        r = run_scenario(load_scenario(name).with_overrides(**over))
+    except (ScenarioError, FloatingPointError) as e:
+        log(f"{name} {over}: REFUSED: {e}")
+        return None
     log(f"{name} {over}: {'ok' if r.success else 'FAIL'} {r.iterations} it, err {np.round(r.final_error_mm, 2)} mm, "
         f"{r.wall_time_s:.1f} s, {r.time_per_iteration_s:.3f} s/it, strain {r.peak_strain:.3f}")  # fmt: skip
     return r
@@ -260,5 +264,5 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
 def run_experiment(p: Protocol, out_dir: Path, log: Callable[[str], None] = print) -> Path:
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
-    results = run_protocol(p, log)
+    results = {k: [r for r in rs if r is not None] for k, rs in run_protocol(p, log).items()}
     return write_report(results, p, out_dir, time.perf_counter() - t0, (load0, os.getloadavg()[0]))

@@ -9,8 +9,9 @@ import numpy as np
 from sim.scenes import Scene
 from sim.types import Model
 
-# a target point further than this outside the tissue (m) is refused
-MAX_TARGET_DISTANCE = 0.005
+# a target point further than this outside the tissue's tets (m) is refused; the liver's smooth display
+# surface lies up to 12 mm outside its 18 mm tets (measured), and its vertices must stay valid targets
+MAX_TARGET_DISTANCE = 0.015
 
 
 @dataclass
