@@ -18,6 +18,21 @@ import time
 import numpy as np
 
 
+def carries_mesh(frame: bytes) -> bool:
+    """Does one viser websocket frame update the tissue mesh? (header: 8 B raw size, 8 B zstd size, msgpack)"""
+    import msgspec
+    import zstandard
+
+    raw_size, n = int.from_bytes(frame[:8], "little"), int.from_bytes(frame[8:16], "little")
+    packed = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + n], max_output_size=raw_size)
+    inner = msgspec.msgpack.decode(packed)
+    for m in inner["messages"]:
+        name = m.get("name")
+        if name == "/tissue_heat" or (name == "/tissue" and "vertices" in str(m.get("updates", m.get("props", "")))):
+            return True
+    return False
+
+
 def count_mesh_frames(port: int, seconds: float, out: dict) -> None:
     import viser
     import websockets
@@ -33,7 +48,7 @@ def count_mesh_frames(port: int, seconds: float, out: dict) -> None:
                 except asyncio.TimeoutError:
                     break
                 total += 1
-                if isinstance(msg, bytes) and b"/tissue" in msg and b"vertices" in msg:
+                if isinstance(msg, bytes) and carries_mesh(msg):
                     n += 1
             out["mesh_frames"], out["frames"] = n, total
 
@@ -45,6 +60,7 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="+", default=["patch", "liver"])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--warmup", type=float, default=8.0)
+    ap.add_argument("--heatmap", action="store_true", help="strain heatmap on (the mesh goes as GLB each frame)")
     args = ap.parse_args()
 
     from app.serve import make_app
@@ -61,6 +77,7 @@ def main() -> None:
         s.add_target_vertex(int(free[0]))
         s.set_goal(0, V[free[0]] + [0.012, 0.0, 0.0])
         s.update_settings(max_iterations=100000)
+        app.view.heatmap = args.heatmap
         s.start()
         s.start_autonomy()
         render = threading.Thread(target=app.run, args=(args.warmup + args.seconds + 1.0,))
@@ -79,7 +96,8 @@ def main() -> None:
         app.server.stop()
         rows.append((name, result.get("mesh_frames", 0) / el, result.get("frames", 0) / el, iters / el,
                      s.snapshot.ms_per_iteration))  # fmt: skip
-    print(f"\n{'scene':<14} {'mesh frames/s':>14} {'ws frames/s':>12} {'MPPI it/s':>10} {'ms/iteration':>13}")
+    print(f"\nheatmap {'on' if args.heatmap else 'off'}")
+    print(f"{'scene':<14} {'mesh frames/s':>14} {'ws frames/s':>12} {'MPPI it/s':>10} {'ms/iteration':>13}")
     for r in rows:
         print(f"{r[0]:<14} {r[1]:14.1f} {r[2]:12.1f} {r[3]:10.2f} {r[4]:13.0f}")
 
