@@ -134,7 +134,8 @@ class _MPPIController:
         scene = scene.with_material(youngs_modulus=e_plant)  # predictor E = mismatch x plant E
         task = Task(point_tet=[t.tet for t in targets], point_weights=np.stack([t.weights for t in targets]),
                     goals=np.stack([t.goal for t in targets]), rest_points=np.stack([t.rest for t in targets]),
-                    tolerance=settings.tolerance_mm * 1e-3, **(task_kw or {}))  # fmt: skip
+                    tolerance=settings.tolerance_mm * 1e-3, strain_limit=settings.strain_limit,
+                    force_limit=settings.force_limit_n, **(task_kw or {}))  # fmt: skip
         adaptive = settings.temperature <= 0.0
         base = base_config or MPPIConfig.for_device(plant.device)
         config = dataclasses.replace(

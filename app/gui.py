@@ -17,8 +17,6 @@ import viser.uplot as uplot
 from app.session import Session, Snapshot
 
 CLICK_MODES = ("pick target", "pick grasp point", "camera only")
-STRAIN_LIMIT = 0.2  # the controller's default safety limits (control.Task), flagged in the status line
-FORCE_LIMIT_N = 5.0
 COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
 
@@ -165,13 +163,15 @@ class Panel:
         def over(value: float, limit: float) -> str:
             return f" (**over the {limit:g} limit**)" if value > limit else ""
 
+        lim = snap.settings
+
         ok = {None: "-", True: "yes", False: "no"}[snap.success]
         errs = ", ".join(f"{e:.1f}" for e in snap.errors_mm) or "-"
         return (
             f"**{snap.mode}** · iteration {snap.iteration} · {snap.ms_per_iteration:.0f} ms/iteration · "
             f"{snap.control_hz:.1f} Hz · success: {ok}  \n"
-            f"error (mm): {errs}  \npeak strain {snap.peak_strain:.3f}{over(snap.peak_strain, STRAIN_LIMIT)} · "
-            f"max force {snap.max_force_n:.2f} N{over(snap.max_force_n, FORCE_LIMIT_N)}  \n"
+            f"error (mm): {errs}  \npeak strain {snap.peak_strain:.3f}{over(snap.peak_strain, lim.strain_limit)} · "
+            f"max force {snap.max_force_n:.2f} N{over(snap.max_force_n, lim.force_limit_n)}  \n"
             f"{snap.message}"
         )
 

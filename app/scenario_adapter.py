@@ -46,13 +46,13 @@ def load_for_app(path: Path, settings, device: str | None) -> AppScenario:
         rollouts=config.rollouts, horizon=config.horizon,
         temperature=0.0 if config.adaptive_temperature else config.temperature, noise_mm=config.noise_std * 1e3,
         mismatch=config.stiffness_scale, rate_limit_mm=config.rate_limit * 1e3, tolerance_mm=task.tolerance * 1e3,
+        strain_limit=task.strain_limit, force_limit_n=min(task.force_limit, 1e4),
     )  # fmt: skip
     if "max_iterations" in sc.run:
         changes["max_iterations"] = int(sc.run["max_iterations"])
     settings = dataclasses.replace(settings.validated(**changes), seed=config.seed)
     plant_kw = dict(dt=plant.dt, substeps=plant.solver.substeps, iterations=plant.solver.iterations)
-    task_kw = dict(strain_limit=task.strain_limit, strain_margin=task.strain_margin, force_limit=task.force_limit,
-                   weights=task.weights)  # fmt: skip
+    task_kw = dict(strain_margin=task.strain_margin, weights=task.weights)
     targets = list(zip(np.asarray(task.rest_points), np.asarray(task.goals), strict=True))
     return AppScenario(
         scene=scene, settings=settings, targets=targets, device=sc.device,

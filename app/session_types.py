@@ -25,11 +25,14 @@ class Settings:
     max_iterations: int = 300
     rate_limit_mm: float = 2.5  # largest gripper motion per control step, mm
     seed: int = 0
+    strain_limit: float = 0.2  # plant safety limits the controller must keep (control.Task defaults)
+    force_limit_n: float = 5.0
 
     LIMITS = {  # noqa: RUF012
         "rollouts": (2, 4096), "horizon": (1, 100), "temperature": (0.0, 1e9), "noise_mm": (0.0, 50.0),
         "mismatch": (0.05, 20.0), "youngs_modulus": (10.0, 1e8), "tolerance_mm": (0.01, 100.0),
-        "max_iterations": (1, 100000), "rate_limit_mm": (0.01, 50.0),
+        "max_iterations": (1, 100000), "rate_limit_mm": (0.01, 50.0), "strain_limit": (1e-3, 5.0),
+        "force_limit_n": (1e-3, 1e4),
     }  # fmt: skip
 
     def validated(self, **changes) -> Settings:
