@@ -102,7 +102,7 @@ def test_pick_drag_autonomy_error_falls(page, ws_frames, browser, server_url, tm
 
     # hand over to MPPI; the reported error must fall
     page.get_by_role("button", name="Start autonomy").click()
-    page.wait_for_function("() => /autonomy/.test(document.body.innerText)", timeout=20_000)
+    page.wait_for_function("() => /autonomy · iteration/.test(document.body.innerText)", timeout=20_000)
     n0, t_ws = len(ws_frames), time.time()
     rendered = page.evaluate(COUNT_MESH_UPDATES, 4000)
     ws_rate = (len(ws_frames) - n0) / (time.time() - t_ws)
