@@ -246,7 +246,7 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
         "## Notes",
         "",
         "- Goals are reachable by construction (`docs/experiments/make_goals.py`): the plant itself was driven "
-        "to them; every goal is 10-20 mm (patch) or 18-25 mm (liver) from the target's start.",
+        "to them; every goal is 10-20 mm (patch) or about 18-25 mm (liver) from the target's start.",
         "- Strain limits: the patch scenarios use 0.5, the liver and triangulation 0.8, because on these coarse "
         "meshes the tets next to a point grasp or clamp reach 0.2 after 5-10 mm of gripper travel (measured; see "
         "the scenario files). The controller kept the plant below the limit in every run (column above).",
