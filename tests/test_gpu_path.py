@@ -32,7 +32,7 @@ def cpu_blocks():
 
 
 def _run(model, schedule: str, device: str, block_dim: int | None = None, shared: bool = False, fast: bool = False,
-         max_registers: int | None = None, steps: int = 3, worlds: int = 3):  # fmt: skip
+         max_registers: int | None = None, steps: int = 3, worlds: int = 3, planar: bool = False):  # fmt: skip
     """Positions (W, N, 3) after ``steps`` control steps with the grippers moving differently per world."""
     solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule)
     solver.fused_block_dim = block_dim
@@ -41,7 +41,9 @@ def _run(model, schedule: str, device: str, block_dim: int | None = None, shared
     solver.fused_max_registers = max_registers
     state, ctl = make_state(model, worlds), make_control(model, worlds)
     g0 = ctl.gripper_targets.numpy()
-    push = np.array([0.004, -0.002, 0.001], np.float32)
+    # in-plane on the patch, as its grippers move: lifting the thin patch off its support makes the result
+    # hinge on contact decisions at rounding level, so kernels that contract FMAs differently part ways
+    push = np.array([0.004, -0.002, 0.0 if planar else 0.001], np.float32)
     for k in range(1, steps + 1):
         ctl.gripper_targets.assign(g0 + push * k * np.arange(1, worlds + 1, dtype=np.float32)[:, None, None])
         solver.step(state, state, ctl, 0.05)
@@ -107,8 +109,9 @@ def test_fused_shared_refuses_a_mesh_too_large_for_shared_memory():
                          ids=["global", "shared", "shared_fast_math", "shared_112_registers"])  # fmt: skip
 def test_fused_matches_parallel_on_cuda(scene, shared, fast, regs):
     model = make_scene(scene).build("cuda").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
-    x_ref, _ = _run(model, "parallel", "cuda")
-    x, _ = _run(model, "fused", "cuda", shared=shared, fast=fast, max_registers=regs)
+    planar = make_scene(scene).planar
+    x_ref, _ = _run(model, "parallel", "cuda", planar=planar)
+    x, _ = _run(model, "fused", "cuda", shared=shared, fast=fast, max_registers=regs, planar=planar)
     moved = np.abs(x_ref - model.rest_positions_np).max()
     assert moved > 1e-3
     # IEEE: the same operations in the same order (FMA contraction may differ between the kernels);
