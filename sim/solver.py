@@ -42,10 +42,10 @@ class XPBDSolver:
         method: ``"gauss_seidel"`` (graph-coloured, default) or ``"jacobi"`` (averaged, relaxed).
         relaxation: Jacobi over-relaxation factor omega (ignored by Gauss-Seidel).
         schedule: ``"serial"`` (one thread per world runs the whole step: no launch overhead, the
-            default on CPU) or ``"parallel"`` (one thread per element and colour, the default on
-            CUDA). Both give the same Gauss-Seidel order; Jacobi is always parallel. ``"fused"``
-            (Gauss-Seidel): one launch per control step, one thread block per world, barriers between
-            colours (``sim/solver_gpu.py``); same order again.
+            default on CPU), ``"parallel"`` (one thread per element and colour; Jacobi always) or
+            ``"fused"`` (the default on CUDA: one launch per control step, one thread block per world,
+            barriers between colours, positions in shared memory; ``sim/solver_gpu.py``). All three
+            give the same Gauss-Seidel order.
     """
 
     def __init__(
@@ -67,11 +67,17 @@ class XPBDSolver:
         self.iterations = int(iterations)
         self.method = method
         self.relaxation = float(relaxation)
+        on_cpu = wp.get_device(model.device).is_cpu
         if schedule is None:
-            schedule = "serial" if wp.get_device(model.device).is_cpu and method == "gauss_seidel" else "parallel"
+            # measured on an H100 (bench/README.md): fused is 2-3x faster than parallel at 300-1000 worlds
+            schedule = "parallel" if method != "gauss_seidel" else ("serial" if on_cpu else "fused")
         if schedule not in ("serial", "parallel", "fused") or (schedule != "parallel" and method != "gauss_seidel"):
             raise ValueError(f"schedule {schedule!r} not available with method {method!r}")
         self.schedule = schedule
+        # fused-schedule options (sim/solver_gpu.py): positions in shared memory where a world fits
+        from sim.solver_gpu import SHARED_NODE_CAPACITY
+
+        self.fused_shared = not on_cpu and model.num_nodes <= SHARED_NODE_CAPACITY
         self._scratch: dict[int, _Scratch] = {}
         self._gravity = wp.vec3(*model.gravity)
         counts = np.bincount(model.tets_np.ravel(), minlength=model.num_nodes).astype(np.float32)
