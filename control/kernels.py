@@ -140,38 +140,42 @@ def tracking_cost(
 
 @wp.kernel
 def world_peaks(
-    # Params:
-    hold_world: int,
     # Data in:
     strain_now: wp.array2d(dtype=float),
     force_now: wp.array2d(dtype=wp.vec3),
-    plant_strain: wp.array2d(dtype=float),
-    plant_force: wp.array2d(dtype=wp.vec3),
     # Data out:
     strain_out: wp.array(dtype=float),
     force_out: wp.array(dtype=float),
 ):
-    """Per world: the worst tet's max principal strain and the largest gripper force (N) of this step.
-
-    Drift correction (``hold_world`` >= 0), per tet t and gripper g:
-    s = max_t (s_plant[t] + s[m, t] - s[hold, t]),  f = max_g |F_plant[g] + F[m, g] - F[hold, g]|,
-    i.e. what the controls add to the plant's measured field, relative to holding still.
-    """
+    """Per world: the worst tet's max principal strain and the largest gripper force (N) of this step."""
     m = wp.tid()
     s = wp.float32(-1.0e30)
     for t in range(strain_now.shape[1]):
-        v = strain_now[m, t]
-        if hold_world >= 0:
-            v = plant_strain[0, t] + v - strain_now[hold_world, t]
-        s = wp.max(s, v)
+        s = wp.max(s, strain_now[m, t])
     f = wp.float32(0.0)
     for g in range(force_now.shape[1]):
-        fv = force_now[m, g]
-        if hold_world >= 0:
-            fv = plant_force[0, g] + fv - force_now[hold_world, g]
-        f = wp.max(f, wp.length(fv))
+        f = wp.max(f, wp.length(force_now[m, g]))
     strain_out[m] = s
     force_out[m] = f
+
+
+@wp.kernel
+def plant_peak(
+    # Data in:
+    strain: wp.array2d(dtype=float),
+    force: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    out: wp.array(dtype=float),
+):
+    """out = [the plant's (world 0) peak strain, largest gripper force (N)] now (one thread)."""
+    s = wp.float32(-1.0e30)
+    for t in range(strain.shape[1]):
+        s = wp.max(s, strain[0, t])
+    f = wp.float32(0.0)
+    for g in range(force.shape[1]):
+        f = wp.max(f, wp.length(force[0, g]))
+    out[0] = s
+    out[1] = f
 
 
 @wp.kernel
@@ -185,10 +189,12 @@ def safety_cost(
     force_weight: float,
     hard_penalty: float,
     record: int,
+    hold_world: int,
     # Data in:
     step_strain: wp.array(dtype=float),
     step_force: wp.array(dtype=float),
     strain_bias: wp.array(dtype=float),
+    plant_strain: wp.array(dtype=float),
     # Data in/out:
     peak_strain: wp.array(dtype=float),
     peak_force: wp.array(dtype=float),
@@ -201,8 +207,9 @@ def safety_cost(
     J[m] += w_s (max(0, s - s_soft) / s_lim)^2 + w_f (max(0, f - f_soft) / f_lim)^2, plus ``hard_penalty``
     (and the same quadratic growth) when s > s_lim or f > f_lim. ``peak_*`` track the horizon maxima.
     s is the predicted strain minus ``strain_bias[0]`` (the predictor's measured over-estimate, 0 when
-    not corrected). With ``record``, world 0's uncorrected s is written to ``recorded_strain[0]``.
-    ``step_strain`` / ``step_force`` come from ``world_peaks`` (drift-corrected there).
+    not corrected). With ``record``, world 0's uncorrected s is written to ``recorded_strain[0]``. With
+    ``hold_world`` >= 0 (drift correction) s <- s_plant + max(0, s[m] - s[hold]): the strain the controls
+    add to the plant's, relative to holding still; the force f likewise.
     """
     m = wp.tid()
     s = step_strain[m]
@@ -210,6 +217,9 @@ def safety_cost(
     if record != 0 and m == 0:
         recorded_strain[0] = s
     s = s - strain_bias[0]
+    if hold_world >= 0:
+        s = plant_strain[0] + wp.max(step_strain[m] - step_strain[hold_world], 0.0)
+        f = plant_strain[1] + wp.max(step_force[m] - step_force[hold_world], 0.0)
     peak_strain[m] = wp.max(peak_strain[m], s)
     peak_force[m] = wp.max(peak_force[m], f)
     c = wp.float32(0.0)

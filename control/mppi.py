@@ -50,9 +50,8 @@ class MPPIConfig:
     strain over-estimate (0: off; needs ``zero_sample``), see ``kernels.update_strain_bias``.
     integral_gain / _radius / _cap: integral action on the goals against the steady offset of a
     mismatched model (0: off), see ``kernels.integrate_goal_offset``.
-    drift_correction: the last rollout holds the grippers still; every rollout's targets, per-tet strain and
-    per-gripper force are taken relative to it and added to the plant's measured values (removes the
-    predictor's free drift).
+    drift_correction: the last rollout holds the grippers still; every rollout's targets, strain and force
+    are taken relative to it and added to the plant's measured values (removes the predictor's free drift).
     use_cuda_graph: capture the iteration (default: on CUDA).
     """
 
@@ -169,8 +168,7 @@ class MPPI:
         self._y_plant = wp.zeros(task.num_points, dtype=wp.vec3, device=dev)
         self._step_strain = wp.zeros(M, dtype=float, device=dev)
         self._step_force = wp.zeros(M, dtype=float, device=dev)
-        self._plant_tet_strain = wp.zeros((1, self.model.num_tets), dtype=float, device=dev)
-        self._plant_force = wp.zeros((1, max(G, 1)), dtype=wp.vec3, device=dev)
+        self._plant_strain = wp.zeros(2, dtype=float, device=dev)  # [peak strain, peak gripper force N]
         # branches settled here
         self._adaptive = int(cfg.adaptive_temperature)
         self._zero_sample = int(cfg.zero_sample)
@@ -271,8 +269,8 @@ class MPPI:
         )  # fmt: skip
         if self._hold >= 0 and cfg.safety:
             plant_strain, plant_force = self.solver.compute_diagnostics(plant_state)
-            wp.copy(self._plant_tet_strain, plant_strain)
-            wp.copy(self._plant_force, plant_force)
+            wp.launch(K.plant_peak, dim=1, inputs=[plant_strain, plant_force], outputs=[self._plant_strain],
+                      device=dev)  # fmt: skip
         if self._correct_strain:
             plant_strain, _ = self.solver.compute_diagnostics(plant_state)
             wp.launch(
@@ -297,17 +295,14 @@ class MPPI:
             )  # fmt: skip
             if cfg.safety:
                 strain, force = self.solver.compute_diagnostics(self.state)
-                wp.launch(
-                    K.world_peaks, dim=M,
-                    inputs=[self._hold, strain, force, self._plant_tet_strain, self._plant_force],
-                    outputs=[self._step_strain, self._step_force], device=dev,
-                )  # fmt: skip
+                wp.launch(K.world_peaks, dim=M, inputs=[strain, force], outputs=[self._step_strain, self._step_force],
+                          device=dev)  # fmt: skip
                 wp.launch(
                     K.safety_cost, dim=M,
                     inputs=[self._strain_soft, float(task.strain_limit), float(w.strain), self._force_soft,
                             self._force_limit, self._force_weight, float(w.hard_penalty),
-                            int(self._correct_strain and t == 0), self._step_strain, self._step_force,
-                            self._strain_bias],
+                            int(self._correct_strain and t == 0), self._hold, self._step_strain, self._step_force,
+                            self._strain_bias, self._plant_strain],
                     outputs=[self._peak_strain, self._peak_force, self._cost, self._predicted_strain], device=dev,
                 )  # fmt: skip
         wp.launch(
