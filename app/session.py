@@ -414,6 +414,7 @@ class Session:
         surface = np.einsum("vk,vkj->vj", self._surf_w, pos[tets[self._surf_tet]])
         strain_w, force_w = self.plant.solver.compute_diagnostics(self.plant.state)
         strain = strain_w.numpy()[0]
+        safety_strain = self.plant.solver.safety_strain(self.plant.state).numpy()[0]
         force = force_w.numpy()[0, : len(cmd)]
         with self._lock:
             targets = list(self._targets)
@@ -439,7 +440,7 @@ class Session:
                 targets=y, goals=np.stack([t.goal for t in targets]) if K else np.zeros((0, 3)),
                 target_vertices=tuple(t.vertex for t in targets), errors_mm=err, mode=self._mode,
                 iteration=self._iteration, ms_per_iteration=self._iter_ms, control_hz=self._hz,
-                success=self._success, message=self._message, peak_strain=float(strain.max(initial=0.0)),
+                success=self._success, message=self._message, peak_strain=float(safety_strain.max(initial=0.0)),
                 max_force_n=float(np.linalg.norm(force, axis=1).max(initial=0.0)),
                 history_t=np.array([h[0] for h in hist]),
                 history_err_mm=np.array([h[1] for h in hist]).reshape(len(hist), K),

@@ -268,11 +268,13 @@ class MPPI:
             outputs=[self._goal_offset, self._goals_eff, self._y_plant], device=dev,
         )  # fmt: skip
         if self._hold >= 0 and cfg.safety:
-            plant_strain, plant_force = self.solver.compute_diagnostics(plant_state)
+            _, plant_force = self.solver.compute_diagnostics(plant_state)
+            plant_strain = self.solver.safety_strain(plant_state)
             wp.launch(K.plant_peak, dim=1, inputs=[plant_strain, plant_force], outputs=[self._plant_strain],
                       device=dev)  # fmt: skip
         if self._correct_strain:
-            plant_strain, _ = self.solver.compute_diagnostics(plant_state)
+            self.solver.compute_diagnostics(plant_state)
+            plant_strain = self.solver.safety_strain(plant_state)
             wp.launch(
                 K.update_strain_bias, dim=1,
                 inputs=[float(cfg.strain_correction), plant_strain, self._predicted_strain, self._counter],
@@ -294,7 +296,8 @@ class MPPI:
                         self._goals_eff, self.state.positions, self._y_plant], outputs=[self._cost], device=dev,
             )  # fmt: skip
             if cfg.safety:
-                strain, force = self.solver.compute_diagnostics(self.state)
+                _, force = self.solver.compute_diagnostics(self.state)
+                strain = self.solver.safety_strain(self.state)
                 wp.launch(K.world_peaks, dim=M, inputs=[strain, force], outputs=[self._step_strain, self._step_force],
                           device=dev)  # fmt: skip
                 wp.launch(

@@ -44,6 +44,7 @@ def build_model(
     grasps: list[Grasp] | None = None,
     attachments: Attachments | None = None,
     tet_stiffness_scale: np.ndarray | None = None,
+    strain_monitored: np.ndarray | None = None,
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81),
     support_height: float = -np.inf,
     support_friction: float = 0.0,
@@ -56,6 +57,7 @@ def build_model(
         youngs_modulus: Pa. poisson_ratio: in (0, 0.5). density: kg/m^3. damping: 1/s.
         fixed: clamped node indices. grasps: one per gripper. attachments: soft-soft ties.
         tet_stiffness_scale: (T,) factor on E per tet (default 1).
+        strain_monitored: (T,) bool, tets the strain safety limit applies to (default all).
         gravity: m/s^2. support_height: z of the support plane (m); -inf for none.
     """
     nodes = np.asarray(nodes, np.float64)
@@ -73,6 +75,7 @@ def build_model(
     order, tet_offsets = colour_elements(tets)
     tets = tets[order]
     scale = scale[order]
+    monitored = np.ones(len(tets), bool) if strain_monitored is None else np.asarray(strain_monitored, bool)[order]
 
     x = nodes[tets]
     dm = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)  # columns
@@ -115,6 +118,7 @@ def build_model(
         tet_rest_inv=f32(rest_inv, wp.mat33),
         tet_volume=f32(vol),
         tet_stiffness_scale=f32(scale),
+        tet_strain_monitored=f32(monitored),
         node_mass=f32(mass),
         node_inv_mass=f32(inv_mass),
         grasp_node=i32(grasp_node),
@@ -136,6 +140,7 @@ def build_model(
         attach_colour_offsets=a_offsets,
         rest_positions_np=nodes,
         tets_np=tets,
+        tet_strain_monitored_np=monitored,
         fixed_np=fixed,
         grasp_node_np=grasp_node,
         grasp_gripper_np=grasp_gripper,

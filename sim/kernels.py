@@ -527,11 +527,16 @@ def tet_strain_and_forces(
     poisson: wp.array(dtype=float),
     # Data in:
     x: wp.array2d(dtype=wp.vec3),
+    strain_monitored: wp.array(dtype=float),
     # Data out:
     max_strain: wp.array2d(dtype=float),
+    safety_strain: wp.array2d(dtype=float),
     node_force: wp.array2d(dtype=wp.vec3),
 ):
     """Per-tet maximum principal (logarithmic, 'true') strain ln(sigma_max), and elastic nodal forces.
+
+    ``safety_strain`` is the same strain where ``strain_monitored`` is 1 and -1 elsewhere, so that its
+    maximum over tets is the peak strain the safety limit applies to.
 
     First Piola stress of eq. (4): P = 2 mu (F - R) + lambda (det F - 1) cof(F).
     Nodal forces f_i = -V P Dm^-T e_i (i = 1..3), f_0 = -(f_1 + f_2 + f_3), summed into ``node_force``.
@@ -547,7 +552,10 @@ def tet_strain_and_forces(
     sigma = wp.vec3()
     v = wp.mat33()
     wp.svd3(f, u, sigma, v)
-    max_strain[w, t] = wp.log(wp.max(sigma[0], 1.0e-6))
+    strain = wp.log(wp.max(sigma[0], 1.0e-6))
+    max_strain[w, t] = strain
+    # the safety measure skips tets next to point grasps and clamps (mesh-dependent singularities)
+    safety_strain[w, t] = wp.where(strain_monitored[t] > 0.0, strain, -1.0)
     mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
     stress = (f - u @ wp.transpose(v)) * (2.0 * mu) + cofactor(f) * (lam * (wp.determinant(f) - 1.0))
     h = stress @ wp.transpose(rinv) * (-volume[t])

@@ -52,6 +52,11 @@ class Scene:
     surface_faces: np.ndarray = field(default=None)  # (S, 3)
     anchor_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (a, 3) m, drawn as anchors
     tissue_nodes: np.ndarray | None = None  # (n,) nodes of the manipulated body (liver, not bed); None: all
+    # m: the strain safety limit applies to tissue tets whose centre is at least this far from every grasped
+    # and clamped node. Next to a point grasp or clamp the strain of linear tets is a singularity that grows
+    # without bound as the mesh is refined; 20 mm from them it is stable under refinement (liver, 18 / 12 mm
+    # grids: 0.445 / 0.448 at the same goal).
+    strain_exclusion_radius: float = 0.02
 
     def __post_init__(self) -> None:
         if self.surface_vertices is None:
@@ -95,14 +100,28 @@ class Scene:
             taken |= set(nodes.tolist())
             grasps.append(Grasp(nodes=nodes, position=np.asarray(p, float)))
         m = self.material
+        monitored = self.strain_monitored_tets(np.concatenate([g.nodes for g in grasps] + [self.fixed]))
         return build_model(
             self.mesh.nodes, self.mesh.tets,
             youngs_modulus=m.youngs_modulus, poisson_ratio=m.poisson_ratio, density=m.density,
             damping=m.damping, fixed=self.fixed, grasps=grasps, attachments=self.attachments,
-            tet_stiffness_scale=self.tet_stiffness_scale,
+            tet_stiffness_scale=self.tet_stiffness_scale, strain_monitored=monitored,
             gravity=self.gravity if gravity else (0.0, 0.0, 0.0),
             support_height=self.support_height, support_friction=self.support_friction, device=device,
         )  # fmt: skip
+
+    def strain_monitored_tets(self, held_nodes: np.ndarray) -> np.ndarray:
+        """(T,) bool in mesh order: tissue tets at least ``strain_exclusion_radius`` from ``held_nodes``
+        (grasped and clamped); all tissue tets if that leaves none."""
+        tets = self.mesh.tets
+        tissue = np.ones(len(tets), bool) if self.tissue_nodes is None else np.all(np.isin(tets, self.tissue_nodes), 1)
+        held = self.mesh.nodes[np.unique(np.asarray(held_nodes, int))]
+        if len(held) == 0:
+            return tissue
+        centres = self.mesh.nodes[tets].mean(axis=1)
+        d = np.min(np.linalg.norm(centres[:, None, :] - held[None], axis=-1), axis=1)
+        far = tissue & (d >= self.strain_exclusion_radius)
+        return far if far.any() else tissue
 
     def embed(self, points: np.ndarray, model: Model) -> tuple[np.ndarray, np.ndarray]:
         """Embed material points (P, 3) m at rest in ``model``'s tets: (tet (P,), weights (P, 4)).
@@ -143,7 +162,7 @@ def patch_scene() -> Scene:
         material=Material(youngs_modulus=20e3, poisson_ratio=0.45, density=1070.0, damping=20.0),
         fixed=fixed,
         gripper_points=np.array([[h, 0.0, 0.0]]),
-        grasp_radius=0.004,
+        grasp_radius=0.011,  # a 20 x 10 mm jaw: 8 nodes of the 1 cm grid
         workspace=(np.array([-0.08, -0.08, -0.01]), np.array([0.08, 0.08, 0.01])),
         planar=True,
         support_height=-gen.PATCH_THICKNESS / 2,
@@ -205,7 +224,7 @@ def liver_scene() -> Scene:
         material=Material(youngs_modulus=5e3, poisson_ratio=0.45, density=1060.0, damping=10.0),
         fixed=np.concatenate([rim, clamp]),
         gripper_points=_on_display_surface(mesh, [[-0.06, -0.06, 0.04]]),
-        grasp_radius=0.021,
+        grasp_radius=0.03,  # a jaw holding 13 nodes of the 18 mm grid
         workspace=(np.array([-0.2, -0.15, 0.0]), np.array([0.2, 0.15, 0.2])),
         planar=False,
         support_height=0.0,

@@ -28,6 +28,7 @@ class _Scratch:
     delta: wp.array  # (W, N) vec3 (Jacobi only)
     gripper_start: wp.array  # (W, G) vec3
     max_strain: wp.array  # (W, T) float
+    safety_strain: wp.array  # (W, T) float: max_strain on monitored tets, -1 elsewhere
     node_force: wp.array  # (W, N) vec3
     gripper_force: wp.array  # (W, G) vec3
 
@@ -94,6 +95,7 @@ class XPBDSolver:
                 delta=wp.zeros((W, m.num_nodes), dtype=wp.vec3, device=d),
                 gripper_start=wp.zeros((W, max(m.num_grippers, 1)), dtype=wp.vec3, device=d),
                 max_strain=wp.zeros((W, m.num_tets), dtype=float, device=d),
+                safety_strain=wp.zeros((W, m.num_tets), dtype=float, device=d),
                 node_force=wp.zeros((W, m.num_nodes), dtype=wp.vec3, device=d),
                 gripper_force=wp.zeros((W, max(m.num_grippers, 1)), dtype=wp.vec3, device=d),
             )
@@ -205,7 +207,8 @@ class XPBDSolver:
     def compute_diagnostics(self, state: State) -> tuple[wp.array, wp.array]:
         """Per-tet max principal true strain (W, T) and per-gripper tissue reaction force (W, G) vec3, N.
 
-        The arrays are the solver's own buffers, overwritten by the next call.
+        The arrays are the solver's own buffers, overwritten by the next call. The strain the safety
+        limit applies to (monitored tets only) is in ``safety_strain(state)`` after this call.
         """
         m = self.model
         W = state.num_worlds
@@ -215,7 +218,8 @@ class XPBDSolver:
         wp.launch(
             kernels.tet_strain_and_forces, dim=(W, m.num_tets),
             inputs=[m.tets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
-                    m.poisson_ratio, state.positions, s.max_strain, s.node_force], device=m.device,
+                    m.poisson_ratio, state.positions, m.tet_strain_monitored, s.max_strain, s.safety_strain,
+                    s.node_force], device=m.device,
         )  # fmt: skip
         if m.grasp_node.shape[0]:
             wp.launch(
@@ -224,6 +228,11 @@ class XPBDSolver:
                         s.gripper_force], device=m.device,
             )  # fmt: skip
         return s.max_strain, s.gripper_force
+
+    def safety_strain(self, state: State) -> wp.array:
+        """(W, T): per-tet strain of the last ``compute_diagnostics(state)`` on the monitored tets
+        (``Model.tet_strain_monitored``), -1 elsewhere; its maximum is the peak strain of eq. (1f)."""
+        return self.scratch(state.num_worlds).safety_strain
 
 
 def reset_worlds(src: State, dst: State, src_world: int = 0) -> None:

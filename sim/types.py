@@ -35,6 +35,7 @@ class Model:
     tet_rest_inv: wp.array  # (T,) mat33, 1/m: inverse rest edge matrix Dm^-1
     tet_volume: wp.array  # (T,) float, m^3: rest volume
     tet_stiffness_scale: wp.array  # (T,) float: multiplies E per tet (e.g. a softer fascia layer)
+    tet_strain_monitored: wp.array  # (T,) float 1/0: tets the strain safety limit applies to
     node_mass: wp.array  # (N,) float, kg: lumped mass (density * volume / 4 per tet)
     node_inv_mass: wp.array  # (N,) float, 1/kg: 0 for fixed and grasped (kinematic) nodes
 
@@ -60,6 +61,7 @@ class Model:
     attach_colour_offsets: np.ndarray  # (C_a + 1,) int
     rest_positions_np: np.ndarray  # (N, 3) m
     tets_np: np.ndarray  # (T, 4) int
+    tet_strain_monitored_np: np.ndarray  # (T,) bool
     fixed_np: np.ndarray  # (F,) int: fixed (clamped) node indices
     grasp_node_np: np.ndarray  # (K,) int
     grasp_gripper_np: np.ndarray  # (K,) int

@@ -55,9 +55,12 @@ def test_teleop_moves_gripper_at_rate_limit_and_in_plane():
         snap = s.step_once()
     np.testing.assert_allclose(snap.grippers[0], g0 + [0.005, 0.0, 0.0], atol=1e-6)
     assert np.abs(snap.surface - s.scene.surface_vertices).max() > 1e-3  # the tissue followed
-    near = np.linalg.norm(s.scene.surface_vertices - g0, axis=1) < 0.01
+    # strained where it is pulled: just outside the jaw (which holds the tissue within ~11 mm rigidly) more
+    # than far from it
+    d = np.linalg.norm(s.scene.surface_vertices - g0, axis=1)
+    near, far = (d > 0.012) & (d < 0.03), d > 0.06
     assert snap.vertex_strain.shape == (len(snap.surface),) and np.all(np.isfinite(snap.vertex_strain))
-    assert snap.vertex_strain[near].mean() > snap.vertex_strain[~near].mean()  # strained where it is pulled
+    assert snap.vertex_strain[near].mean() > snap.vertex_strain[far].mean()
     s.release_gripper(0)
     assert s.mode == "idle"
 

@@ -1,9 +1,11 @@
 """Print reachable goals for the shipped scenarios (run once; the results are in control/scenarios/).
 
-A goal is reachable by construction: the plant (true material, accurate solver) is driven by moving its
-grippers by ``travel`` m along ``direction`` at 2.5 mm per 0.1 s step, then settled; each target's
-displacement is its goal offset. Printed: offsets (mm), their lengths, and the plant's peak strain and
-gripper force on the way. Usage: ``python docs/experiments/make_goals.py [patch|liver|triangulation]``.
+A goal is reachable by construction, within the safety limit: the plant (true material, accurate solver)
+is driven by moving its grippers by up to ``travel`` m along ``direction`` at 2.5 mm per 0.1 s step, stopping
+early once its peak (monitored) strain reaches STRAIN_CAP = 0.15, below where the cost starts to penalise
+strain (0.16 = 0.8 x the default 0.2 limit), then settled; each
+target's displacement is its goal offset. Printed: offsets (mm), their lengths, and the plant's peak strain
+and gripper force on the way. Usage: ``python docs/experiments/make_goals.py [patch|liver|triangulation]``.
 """
 
 import sys
@@ -13,6 +15,8 @@ import numpy as np
 from control.plant import Plant
 from sim.scenes import make_scene
 
+STRAIN_CAP = 0.15  # stop the gripper travel here: goals reached below the soft margin (0.8 x 0.2 = 0.16)
+
 # scene -> list of (targets: points (m) or surface-vertex indices, per-gripper directions, travel m)
 CONFIGS = {
     "patch": [
@@ -21,14 +25,16 @@ CONFIGS = {
         ([(0.030, -0.015, 0.0)], [(-0.940, -0.342, 0.0)], 0.020),
         ([(0.020, 0.010, 0.0)], [(1.0, 0.0, 0.0)], 0.020),
     ],
+    # liver directions: among 10 tried per target, ones that move the target far before the strain cap
+    # (+x +y pulls were refused: the CPU controller did not converge on them within the limits)
     "liver": [
-        ([678], [(-1.0, 0.0, 1.0)], 0.035),
+        ([678], [(-1.0, 0.0, 0.3)], 0.035),
         ([2272], [(0.0, 1.0, 1.0)], 0.035),
-        ([182], [(1.0, 0.0, 1.0)], 0.035),
-        ([712], [(-1.0, -1.0, 0.5)], 0.035),
+        ([182], [(-1.0, 0.0, 0.3)], 0.035),
+        ([712], [(-1.0, 0.0, 0.3)], 0.035),
     ],
     "triangulation": [
-        ([None, None], [(-1.0, -1.0, 0.6), (-1.0, 1.0, 0.6)], 0.025),
+        ([None, None], [(-1.0, -1.0, 0.0), (-1.0, 1.0, 0.0)], 0.025),
     ],
 }
 
@@ -56,13 +62,18 @@ def main(name: str) -> None:
         y0 = plant.points(tet, w)
         d = np.array(directions, float)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        peak, force = 0.0, 0.0
-        for k in range(int(np.ceil(travel / 0.0025)) + 20):
-            plant.step(g0 + d * min(0.0025 * (k + 1), travel))
+        peak, force, moved, hold = 0.0, 0.0, 0.0, 0
+        while hold < 20:
+            if peak < STRAIN_CAP and moved < travel:
+                moved = min(moved + 0.0025, travel)
+            else:
+                hold += 1
+            plant.step(g0 + d * moved)
             s, f = plant.diagnostics()
             peak, force = max(peak, s), max(force, float(np.linalg.norm(f, axis=1).max()))
         off = (plant.points(tet, w) - y0) * 1e3
-        print(f"{name} targets {targets} gripper directions {np.round(d, 3).tolist()} travel {travel * 1e3:.0f} mm:")
+        print(f"{name} targets {targets} gripper directions {np.round(d, 3).tolist()} travel {moved * 1e3:.1f} mm "
+              f"(of {travel * 1e3:.0f}):")
         for t, o in zip(targets, off, strict=True):
             print(f"    target {t}: goal_offset_mm = {np.round(o, 1).tolist()} (|.| = {np.linalg.norm(o):.1f} mm)")
         print(f"    plant peak strain {peak:.3f}, peak gripper force {force:.2f} N")
