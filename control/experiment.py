@@ -242,14 +242,18 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
             lines.append(f"| {m} (paper, GPU) | {rate} | {it} | {t} | paper |")
         lines.append("")
     lines += liver_sections(results, out_dir)
+    improved = [r for k, rs in results.items() if "plain" not in k for r in rs]
+    over = [r for r in improved if r.peak_strain > r.strain_limit]
+    worst = max(improved, key=lambda r: r.peak_strain / r.strain_limit) if improved else None
     lines += [
         "## Notes",
         "",
-        "- Goals are reachable by construction (`docs/experiments/make_goals.py`): the plant itself was driven "
-        "to them; every goal is 10-20 mm (patch) or about 18-25 mm (liver) from the target's start.",
-        "- Strain limits: the patch scenarios use 0.5, the liver and triangulation 0.8, because on these coarse "
-        "meshes the tets next to a point grasp or clamp reach 0.2 after 5-10 mm of gripper travel (measured; see "
-        "the scenario files). The controller kept the plant below the limit in every run (column above).",
+        "- Goals are reachable within the safety limit by construction (`docs/experiments/make_goals.py`): the "
+        "plant itself was driven to them, stopping once its peak strain reached 0.15.",
+        "- Strain: the limit (0.2; 0.25 for the triangulation, see its file) applies to the maximum principal "
+        "strain of the tissue tets at least 20 mm from grasped and clamped nodes (`Scene.strain_exclusion_radius`).",
+        f"- Improved MPPI: the plant exceeded its strain limit in {len(over)} of {len(improved)} runs"
+        + (f" (worst {worst.peak_strain:.3f} against {worst.strain_limit:g})." if worst is not None else "."),
         "- Wall time counts the closed loop only (plant settling and setup excluded); iteration time includes "
         "the host copy of the command.",
     ]
