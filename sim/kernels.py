@@ -19,9 +19,7 @@ def lame_parameters(youngs: float, poisson: float):
 
 
 @wp.func
-def deformation_gradient(
-    x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3, rest_inv: wp.mat33
-) -> wp.mat33:
+def deformation_gradient(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3, rest_inv: wp.mat33) -> wp.mat33:
     """F = Ds Dm^-1 with Ds = [x1 - x0, x2 - x0, x3 - x0] (columns)."""
     ds = wp.matrix_from_cols(x1 - x0, x2 - x0, x3 - x0)
     return ds @ rest_inv
@@ -34,6 +32,36 @@ def cofactor(f: wp.mat33) -> wp.mat33:
     c1 = wp.vec3(f[0, 1], f[1, 1], f[2, 1])
     c2 = wp.vec3(f[0, 2], f[1, 2], f[2, 2])
     return wp.matrix_from_cols(wp.cross(c1, c2), wp.cross(c2, c0), wp.cross(c0, c1))
+
+
+POLAR_NEWTON_ITERATIONS = 4  # scaled Newton steps: float32 rounding (1.4e-7) for stretches in [0.5, 2]
+
+
+@wp.func
+def polar_rotation(f: wp.mat33) -> wp.mat33:
+    """Rotation R of the polar decomposition F = R S (S symmetric positive definite), det F > 0.
+
+    Higham's scaled Newton iteration X <- (z X + X^-T / z) / 2, z = |det X|^(-1/3), X_0 = F, with
+    X^-T = cof(X) / det(X): quadratic convergence; 4 fixed steps reach float32 rounding for principal
+    stretches in [0.5, 2] (3 steps: 2e-5) (tests/test_solver.py checks it against a float64 SVD). Its dependent
+    chain is a fraction of ``wp.svd3``'s, which matters because one tet projection is the critical path
+    of every barrier phase on the GPU.
+    Nearly flat or inverted elements (det F <= 0.05) take the SVD with proper U, V (R = U V^T, the
+    closest rotation), which an iteration on F cannot give.
+    """
+    det = wp.determinant(f)
+    if det <= 0.05:
+        u = wp.mat33()
+        sigma = wp.vec3()
+        v = wp.mat33()
+        wp.svd3(f, u, sigma, v)
+        return u @ wp.transpose(v)
+    x = f
+    for _k in range(POLAR_NEWTON_ITERATIONS):
+        z = wp.pow(wp.abs(det), -1.0 / 3.0)
+        x = (x * z + cofactor(x) * (1.0 / (det * z))) * 0.5
+        det = wp.determinant(x)
+    return x
 
 
 @wp.func
@@ -59,9 +87,7 @@ def project_constraint(
     g2 = wp.vec3(h[0, 1], h[1, 1], h[2, 1])
     g3 = wp.vec3(h[0, 2], h[1, 2], h[2, 2])
     g0 = -(g1 + g2 + g3)
-    denom = (
-        w0 * wp.dot(g0, g0) + w1 * wp.dot(g1, g1) + w2 * wp.dot(g2, g2) + w3 * wp.dot(g3, g3) + alpha_tilde
-    )
+    denom = w0 * wp.dot(g0, g0) + w1 * wp.dot(g1, g1) + w2 * wp.dot(g2, g2) + w3 * wp.dot(g3, g3) + alpha_tilde
     dlam = 0.0
     if denom > 1.0e-20:
         dlam = (-c - alpha_tilde * lam) / denom
@@ -91,21 +117,15 @@ def corotated_tet_corrections(
                  energy V mu C_D^2 = C_D^2 / (2 alpha_D)  =>  alpha_D = 1 / (2 mu V).
     Hydrostatic: C_H = det F - 1,  dC_H/dF = cof(F),
                  energy V lambda/2 C_H^2  =>  alpha_H = 1 / (lambda V).
-    alpha~ = alpha / h^2. R = U V^T from the SVD, U, V proper rotations; an inverted element has
-    sigma_2 < 0, so C_D and C_H both push it back to positive volume.
+    alpha~ = alpha / h^2. R is the rotation of the polar decomposition F = R S (``polar_rotation``); for
+    an inverted element it is U V^T with U, V proper, so C_D and C_H both push it back to positive volume.
     The two are solved in sequence (deviatoric first), the second seeing the first's update.
     Returns (dx0, dx1, dx2, dx3, new lambdas).
     """
     # deviatoric
     f = deformation_gradient(x0, x1, x2, x3, rest_inv)
-    u = wp.mat33()
-    sigma = wp.vec3()
-    v = wp.mat33()
-    wp.svd3(f, u, sigma, v)
-    r = u @ wp.transpose(v)
-    c_dev = wp.sqrt(
-        (sigma[0] - 1.0) * (sigma[0] - 1.0) + (sigma[1] - 1.0) * (sigma[1] - 1.0) + (sigma[2] - 1.0) * (sigma[2] - 1.0)
-    )
+    r = polar_rotation(f)
+    c_dev = wp.sqrt(wp.ddot(f - r, f - r))
     d0 = wp.vec3()
     d1 = wp.vec3()
     d2 = wp.vec3()
@@ -113,9 +133,7 @@ def corotated_tet_corrections(
     lam_dev = lambdas[0]
     if c_dev > 1.0e-9:
         alpha_dev = inv_h2 / (2.0 * mu * volume)
-        d0, d1, d2, d3, dl = project_constraint(
-            (f - r) / c_dev, c_dev, alpha_dev, lam_dev, rest_inv, w0, w1, w2, w3
-        )
+        d0, d1, d2, d3, dl = project_constraint((f - r) / c_dev, c_dev, alpha_dev, lam_dev, rest_inv, w0, w1, w2, w3)
         lam_dev = lam_dev + dl
     # hydrostatic, from the updated positions
     f = deformation_gradient(x0 + d0, x1 + d1, x2 + d2, x3 + d3, rest_inv)
@@ -615,6 +633,4 @@ def embedded_points(
     w, p = wp.tid()
     t = point_tet[p]
     b = point_weights[p]
-    out[w, p] = (
-        x[w, tets[t, 0]] * b[0] + x[w, tets[t, 1]] * b[1] + x[w, tets[t, 2]] * b[2] + x[w, tets[t, 3]] * b[3]
-    )
+    out[w, p] = x[w, tets[t, 0]] * b[0] + x[w, tets[t, 1]] * b[1] + x[w, tets[t, 2]] * b[2] + x[w, tets[t, 3]] * b[3]

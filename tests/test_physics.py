@@ -93,10 +93,19 @@ def test_uniaxial_stretch_lateral_contraction_matches_poisson_ratio(stretched_ba
     nu, model, _, state, motion = stretched_bar
     # float32 positions: the motion per step has a noise floor of a few 1e-8 m at 10 substeps
     assert motion < 2e-7, f"bar did not settle (last step moved {motion:.2e} m)"
-    axial, lateral = _middle_strains(model.rest_positions_np, state.positions_np())
+    rest = model.rest_positions_np
+    axial, lateral = _middle_strains(rest, state.positions_np())
     # uniaxial stress: eps_lateral = -nu eps_axial  (small strain, far from the clamped ends)
-    assert axial == pytest.approx(BAR_STRETCH / BAR_L, rel=0.1)
     assert -lateral / axial == pytest.approx(nu, rel=0.10)
+    # the middle strains more than the 1 % mean (the clamped ends cannot contract): P1 FEM on the same
+    # mesh gives 1.03 % (nu 0.3) and 1.10 % (nu 0.45)
+    fixed = np.where(rest[:, 0] < 1e-9)[0]
+    end = np.where(rest[:, 0] > BAR_L - 1e-9)[0]
+    disp = np.zeros((len(fixed) + len(end), 3))
+    disp[len(fixed) :, 0] = BAR_STRETCH
+    u = fem_displacement(rest, model.tets_np, BAR_E, nu, np.concatenate([fixed, end]), disp)
+    fem_axial, _ = _middle_strains(rest, rest + u)
+    assert axial == pytest.approx(fem_axial, rel=0.05)
 
 
 def test_gripper_reaction_force_of_stretched_bar(stretched_bar):

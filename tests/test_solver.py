@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
+from sim import kernels
 from sim.scenes import make_scene
 from sim.solver import XPBDSolver
 from sim.types import make_control, make_state
@@ -58,3 +60,35 @@ def test_worlds_are_independent():
             solver.step(state, state, control, 0.01)
         runs.append(state.positions.numpy()[1])
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+@wp.kernel
+def _polar_kernel(f: wp.array(dtype=wp.mat33), r: wp.array(dtype=wp.mat33)):
+    i = wp.tid()
+    r[i] = kernels.polar_rotation(f[i])
+
+
+def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    q, _ = np.linalg.qr(rng.normal(size=(n, 3, 3)))
+    return q * np.sign(np.linalg.det(q))[:, None, None]  # proper rotations
+
+
+def test_polar_rotation_matches_svd_rotation():
+    """The tet solver's rotation (scaled Newton; SVD for flat or inverted tets) is the rotation of the
+    polar decomposition, checked against a float64 SVD for stretches in [0.5, 2] in any orientation and
+    for inverted elements (one negative stretch: the closest proper rotation U V^T)."""
+    rng = np.random.default_rng(0)
+    n = 4000
+    stretch = rng.uniform(0.5, 2.0, size=(n, 3))
+    stretch[: n // 4, 2] *= -1.0  # inverted elements
+    f = _random_rotations(rng, n) @ (stretch[:, :, None] * _random_rotations(rng, n))
+    u, _, vt = np.linalg.svd(f)
+    d = np.ones((n, 3))
+    d[:, 2] = np.sign(np.linalg.det(u @ vt))  # proper U V^T
+    r_ref = (u * d[:, None, :]) @ vt
+    f_wp = wp.array(f.astype(np.float32), dtype=wp.mat33, device="cpu")
+    r_wp = wp.zeros(n, dtype=wp.mat33, device="cpu")
+    wp.launch(_polar_kernel, dim=n, inputs=[f_wp, r_wp], device="cpu")
+    err = np.abs(r_wp.numpy() - r_ref).max(axis=(1, 2))
+    assert err[n // 4 :].max() < 1e-5, f"Newton polar off by {err[n // 4 :].max():.1e}"
+    assert np.quantile(err[: n // 4], 0.99) < 1e-3, "SVD branch (inverted elements) off"
