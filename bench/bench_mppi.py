@@ -8,8 +8,8 @@ substeps, iterations, control step, horizon Np):
   * ``mppi``: one whole ``MPPI.command(plant_state)`` per iteration (reset, sampling, Np steps of the
     batched solver with costs, weights, update, shift; the host reads back the command), on CUDA
     captured once as a CUDA graph and replayed;
-  * ``sim``: the predictor alone (reset + Np solver steps + the per-step strain/force diagnostics),
-    a CUDA graph on CUDA: what the controller adds on top of the simulator.
+  * ``sim``: the predictor alone (reset + Np solver steps + the per-step safety peaks of the rollout,
+    ``XPBDSolver.world_peaks``), a CUDA graph on CUDA: what the controller adds on top of the simulator.
 Each row reports the first call (module load / compile) and the graph capture apart from the steady
 state (median of ``reps`` iterations, p10-p90 beside it), the work (tet projections, FLOPs counted from
 the source) and the achieved fraction of the card's FP32 rate; on CUDA the card's FP32 rate and copy
@@ -43,9 +43,12 @@ import sim  # noqa: E402, F401  (sets Warp's kernel cache before Warp initialise
 # svd3 (McAdams et al. 2011: A^T A, 4 Jacobi sweeps x 3 conjugations of ~62 ops, quaternion -> V,
 # B = A V, sort, 3 Givens QR): ~1040 ops. One tet projection (solve_tet): F (54) + svd3 + R (45) +
 # deviatoric gradient and projection (~130) + second F (66) + det and cofactor (41) + hydrostatic
-# projection (~110) + sums (12): ~1500 ops. One diagnostic (tet_strain_and_forces): F + svd3 + stress
-# + nodal forces: ~1300 ops. Each mul, add, div or sqrt counts 1 (an FMA counts 2).
+# projection (~110) + sums (12): ~1500 ops. The rollout's safety peaks (sim/peaks.py, per world and
+# step): per monitored tet F + svd3 + log (~1100 ops); per (gripper, grasped tet) pair F + svd3 + stress
+# + nodal forces (~1300 ops, as one diagnostic of tet_strain_and_forces). Each mul, add, div or sqrt
+# counts 1 (an FMA counts 2).
 FLOP_PER_TET_PROJECTION = 1500
+FLOP_PER_TET_STRAIN = 1100
 FLOP_PER_TET_DIAGNOSTIC = 1300
 # bytes touched per projection if nothing were cached: 4 indices, Dm^-1, volume, scale, 4 inverse
 # masses, 4 positions, 2 multipliers, E and nu read (140 B); 4 positions and 2 multipliers written (56 B).
@@ -230,9 +233,13 @@ def _times(fn, reps: int) -> list[float]:
 
 def _work(model, M, settings, safety=True) -> tuple[float, float]:
     H, S, it = settings["horizon"], settings["substeps"], settings["iterations"]
+    from sim.peaks import grasp_pairs
+
     proj = float(M) * H * S * it * model.num_tets
-    diag = float(M) * H * model.num_tets if safety else 0.0
-    return proj, (proj * FLOP_PER_TET_PROJECTION + diag * FLOP_PER_TET_DIAGNOSTIC) * 1e-9
+    strain = float(M) * H * np.count_nonzero(model.tet_strain_monitored_np) if safety else 0.0
+    pairs = float(M) * H * len(grasp_pairs(model)[0]) if safety else 0.0
+    flop = proj * FLOP_PER_TET_PROJECTION + strain * FLOP_PER_TET_STRAIN + pairs * FLOP_PER_TET_DIAGNOSTIC
+    return proj, flop * 1e-9
 
 
 def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: int, settings: dict,
@@ -259,7 +266,7 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
 
 
 def bench_sim_case(scene_name: str, M: int, device: str, schedule: str, reps: int, settings: dict) -> Row:
-    """The predictor alone: reset + horizon solver steps + diagnostics, a CUDA graph on CUDA."""
+    """The predictor alone: reset + horizon solver steps + safety peaks, a CUDA graph on CUDA."""
     from sim.scenes import make_scene
     from sim.solver import XPBDSolver, reset_worlds
     from sim.types import make_control, make_state
@@ -269,12 +276,14 @@ def bench_sim_case(scene_name: str, M: int, device: str, schedule: str, reps: in
     configure(solver, schedule)
     plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)
     H, dt = settings["horizon"], settings["dt"]
+    peak_strain = wp.zeros(M, dtype=float, device=device)
+    peak_force = wp.zeros(M, dtype=float, device=device)
 
     def rollout():
         reset_worlds(plant, state)
         for _ in range(H):
             solver.step(state, state, ctl, dt)
-            solver.compute_diagnostics(state)
+            solver.world_peaks(state, peak_strain, peak_force)
 
     is_cuda = wp.get_device(device).is_cuda
 
@@ -416,8 +425,8 @@ def write(rows: list[Row], out: Path, settings: dict) -> None:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"settings": settings, "limits": dict(_LIMITS), "flop_per_tet_projection": FLOP_PER_TET_PROJECTION,
-            "flop_per_tet_diagnostic": FLOP_PER_TET_DIAGNOSTIC, "warp": wp.__version__,
-            "machine": platform.platform()}  # fmt: skip
+            "flop_per_tet_strain": FLOP_PER_TET_STRAIN, "flop_per_tet_diagnostic": FLOP_PER_TET_DIAGNOSTIC,
+            "warp": wp.__version__, "machine": platform.platform()}  # fmt: skip
     (out / "bench_mppi.json").write_text(json.dumps({"meta": meta, "rows": [dataclasses.asdict(r) for r in rows]},
                                                     indent=1, default=float))  # fmt: skip
     (out / "bench_mppi.md").write_text(describe(rows, settings) + "\n\n" + table(rows) + "\n")
@@ -446,7 +455,8 @@ def describe(rows: list[Row], settings: dict, limits: dict | None = None) -> str
             f"horizon {settings['horizon']}, substeps {settings['substeps']}, iterations {settings['iterations']}, "
             f"dt {settings['dt']} s. FP32 limit {lim.get('fp32_tflops', float('nan')):.1f} TFLOP/s, copy bandwidth "
             f"{lim.get('bandwidth_tbs', float('nan')):.2f} TB/s ({lim.get('limits_source', '?')}). Work counted: "
-            f"{FLOP_PER_TET_PROJECTION} FLOP per tet projection, {FLOP_PER_TET_DIAGNOSTIC} per diagnostic; "
+            f"{FLOP_PER_TET_PROJECTION} FLOP per tet projection, {FLOP_PER_TET_STRAIN} per monitored tet's strain and "
+            f"{FLOP_PER_TET_DIAGNOSTIC} per grasped tet's forces per step; "
             f"'floor' = counted FLOPs / FP32 limit (the arithmetic bound). '% DRAM' = projections x "
             f"{BYTES_PER_TET_PROJECTION} B (every operand from memory) / time / copy bandwidth: the state of M <= 1000 "
             f"worlds fits in L2, so the memory bound does not apply there.")  # fmt: skip

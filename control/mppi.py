@@ -296,10 +296,8 @@ class MPPI:
                         self._goals_eff, self.state.positions, self._y_plant], outputs=[self._cost], device=dev,
             )  # fmt: skip
             if cfg.safety:
-                _, force = self.solver.compute_diagnostics(self.state)
-                strain = self.solver.safety_strain(self.state)
-                wp.launch(K.world_peaks, dim=M, inputs=[strain, force], outputs=[self._step_strain, self._step_force],
-                          device=dev)  # fmt: skip
+                # one launch: each world's peak monitored strain and largest gripper force (sim/peaks.py)
+                self.solver.world_peaks(self.state, self._step_strain, self._step_force)
                 wp.launch(
                     K.safety_cost, dim=M,
                     inputs=[self._strain_soft, float(task.strain_limit), float(w.strain), self._force_soft,

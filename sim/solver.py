@@ -234,6 +234,19 @@ class XPBDSolver:
         (``Model.tet_strain_monitored``), -1 elsewhere; its maximum is the peak strain of eq. (1f)."""
         return self.scratch(state.num_worlds).safety_strain
 
+    def world_peaks(self, state: State, peak_strain: wp.array, peak_force: wp.array) -> None:
+        """Per world, in one launch (sim/peaks.py): ``peak_strain`` (W,) the max of ``safety_strain`` over the
+        tets and ``peak_force`` (W,) the largest |gripper force| (N) of ``compute_diagnostics``, without
+        computing the per-tet fields. No host synchronisation (capturable). Optional attribute
+        ``peaks_block_dim``: lanes per world (default ``sim.peaks.default_block_dim``)."""
+        from sim.peaks import WorldPeaks, default_block_dim
+
+        key = (id(self.model), getattr(self, "peaks_block_dim", None) or default_block_dim(self.model.device))
+        if getattr(self, "_peaks_key", None) != key:
+            self._peaks = WorldPeaks(self.model, key[1])
+            self._peaks_key = key
+        self._peaks.launch(state.positions, peak_strain, peak_force)
+
 
 def reset_worlds(src: State, dst: State, src_world: int = 0) -> None:
     """Copy world ``src_world`` of ``src`` into every world of ``dst``, on the device (the MPPI reset)."""

@@ -1,0 +1,201 @@
+"""Per-world safety peaks in one launch: the worst monitored strain and the largest gripper force.
+
+The MPPI rollout needs, after every control step and for every world ``w``, two numbers:
+
+* ``peak_strain[w]``: max over the monitored tets (``Model.tet_strain_monitored``) of the max principal
+  true strain ln(sigma_max), the value ``tet_strain_and_forces`` writes into ``safety_strain``; like the
+  maximum of ``safety_strain`` it is at least -1 when some tet is not monitored (-1e30 for an empty mesh);
+* ``peak_force[w]``: max over grippers g of |F_g| (N), F_g = sum over the grasped nodes k of g of
+  (f_k + m_k gravity), f_k the elastic nodal force of the first Piola stress (``gripper_reaction``).
+
+``XPBDSolver.compute_diagnostics`` + ``world_peaks`` (control/kernels.py) get them in five launches
+with global atomics, one SVD per tet, and a final pass in which one thread reads all T strains of its
+world. Here block ``w`` owns world ``w`` (``wp.launch_tiled``, ``w, lane = wp.tid()``):
+
+1. the lanes split the monitored tets (a compact list: unmonitored tets cost nothing, and the lanes of
+   a warp read consecutive entries) and keep a running max, reduced with ``wp.tile_max``;
+2. only tets with a grasped corner contribute to F_g, so the host lists once per model the
+   (gripper, tet) pairs with a vec4 of corner weights (how often each corner is grasped by g, 0 or 1
+   unless a grasp is listed twice); per gripper the lanes split its pairs, each sums its weighted
+   corner forces, ``wp.tile_sum`` adds the lanes' sums, and the host-precomputed sum_k m_k g is added.
+
+Same element functions as ``sim/kernels.py``, so the results equal the old path's up to the order of
+the force summation. Any number of grippers (a loop over them, one block reduction each). On CPU the
+block has one lane unless ``wp.config.enable_cpu_blocks`` (then 8 cooperative fibers, as in the
+tests of the fused solver).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from sim.kernels import cofactor, deformation_gradient, lame_parameters
+
+wp.set_module_options({"enable_backward": False})
+
+DEFAULT_CUDA_BLOCK_DIM = 128  # liver: 1080 monitored tets -> 9 SVDs per lane; M = 300 blocks fit one wave
+
+
+@wp.func
+def tet_log_strain(w: int, t: int, tets: wp.array2d(dtype=int), rest_inv: wp.array(dtype=wp.mat33),
+                   x: wp.array2d(dtype=wp.vec3)) -> float:  # fmt: skip
+    """ln(sigma_max) of tet ``t`` in world ``w`` (as ``tet_strain_and_forces``)."""
+    f = deformation_gradient(x[w, tets[t, 0]], x[w, tets[t, 1]], x[w, tets[t, 2]], x[w, tets[t, 3]], rest_inv[t])
+    u = wp.mat33()
+    sigma = wp.vec3()
+    v = wp.mat33()
+    wp.svd3(f, u, sigma, v)
+    return wp.log(wp.max(sigma[0], 1.0e-6))
+
+
+@wp.func
+def weighted_corner_force(
+    w: int,
+    t: int,
+    corner_weight: wp.vec4,
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    # Data in:
+    x: wp.array2d(dtype=wp.vec3),
+) -> wp.vec3:
+    """sum_c corner_weight[c] f_c (N): the elastic nodal forces of tet ``t`` (as ``tet_strain_and_forces``:
+    P = 2 mu (F - R) + lambda (det F - 1) cof(F), f_i = -V P Dm^-T e_i, f_0 = -(f_1 + f_2 + f_3))."""
+    rinv = rest_inv[t]
+    f = deformation_gradient(x[w, tets[t, 0]], x[w, tets[t, 1]], x[w, tets[t, 2]], x[w, tets[t, 3]], rinv)
+    u = wp.mat33()
+    sigma = wp.vec3()
+    v = wp.mat33()
+    wp.svd3(f, u, sigma, v)
+    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
+    stress = (f - u @ wp.transpose(v)) * (2.0 * mu) + cofactor(f) * (lam * (wp.determinant(f) - 1.0))
+    h = stress @ wp.transpose(rinv) * (-volume[t])
+    f1 = wp.vec3(h[0, 0], h[1, 0], h[2, 0])
+    f2 = wp.vec3(h[0, 1], h[1, 1], h[2, 1])
+    f3 = wp.vec3(h[0, 2], h[1, 2], h[2, 2])
+    return -(f1 + f2 + f3) * corner_weight[0] + f1 * corner_weight[1] + f2 * corner_weight[2] + f3 * corner_weight[3]
+
+
+@wp.kernel
+def world_peaks_tiled(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    monitored_tets: wp.array(dtype=int),
+    num_monitored: int,
+    strain_floor: float,
+    pair_tet: wp.array(dtype=int),
+    pair_corner_weight: wp.array(dtype=wp.vec4),
+    gripper_pair_offsets: wp.array(dtype=int),
+    gripper_weight: wp.array(dtype=wp.vec3),
+    num_grippers: int,
+    # Data in:
+    x: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    peak_strain: wp.array(dtype=float),
+    peak_force: wp.array(dtype=float),
+):
+    """Block ``w``: peak_strain[w] and peak_force[w] (see the module docstring). Every lane reaches every
+    tile reduction (the gripper loop bound is uniform over the block)."""
+    w, lane = wp.tid()
+    nb = wp.block_dim()
+    s = strain_floor
+    for j in range(lane, num_monitored, nb):
+        s = wp.max(s, tet_log_strain(w, monitored_tets[j], tets, rest_inv, x))
+    s_max = wp.tile_max(wp.tile(s))[0]
+    f_max = wp.float32(0.0)  # world_peaks starts from 0 N too
+    for g in range(num_grippers):
+        f = wp.vec3()
+        for e in range(gripper_pair_offsets[g] + lane, gripper_pair_offsets[g + 1], nb):
+            f += weighted_corner_force(w, pair_tet[e], pair_corner_weight[e], tets, rest_inv, volume,
+                                       stiffness_scale, youngs, poisson, x)  # fmt: skip
+        total = wp.tile_sum(wp.tile(f, preserve_type=True))[0] + gripper_weight[g]
+        f_max = wp.max(f_max, wp.length(total))
+    if lane == 0:
+        peak_strain[w] = s_max
+        peak_force[w] = f_max
+
+
+def grasp_pairs(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (gripper, tet) pairs whose tet has a corner grasped by that gripper, sorted by gripper.
+
+    Returns ``pair_tet`` (E,) int, ``corner_weight`` (E, 4) float (how many grasps of the gripper hold
+    each corner: the multiplicity ``gripper_reaction`` sums with) and ``offsets`` (G + 1,) int: gripper
+    g's pairs are ``offsets[g]:offsets[g + 1]``.
+    """
+    tets = np.asarray(model.tets_np)
+    G = int(model.num_grippers)
+    weights: dict[tuple[int, int], np.ndarray] = {}
+    for node, g in zip(model.grasp_node_np, model.grasp_gripper_np, strict=True):
+        if not 0 <= g < G:
+            raise ValueError(f"grasp of node {node} names gripper {g}; the model has {G}")
+        for t, c in zip(*np.nonzero(tets == node), strict=True):
+            weights.setdefault((int(g), int(t)), np.zeros(4, np.float32))[c] += 1.0
+    keys = sorted(weights)
+    pair_tet = np.array([t for _, t in keys], np.int32)
+    corner_weight = np.array([weights[k] for k in keys], np.float32).reshape(-1, 4)
+    offsets = np.searchsorted([g for g, _ in keys], np.arange(G + 1)).astype(np.int32)
+    return pair_tet, corner_weight, offsets
+
+
+def default_block_dim(device) -> int:
+    """Lanes per world: DEFAULT_CUDA_BLOCK_DIM on CUDA; on CPU 1, or 8 with ``wp.config.enable_cpu_blocks``."""
+    if wp.get_device(device).is_cpu:
+        return 8 if wp.config.enable_cpu_blocks else 1
+    return DEFAULT_CUDA_BLOCK_DIM
+
+
+class WorldPeaks:
+    """Device-side lists for one model, built once; ``launch`` writes the per-world peaks in one launch.
+
+    Args:
+        model: the scene (its ``tets_np``, grasps, node masses, gravity and monitored tets are read here).
+        block_dim: lanes per world (default ``default_block_dim``).
+    """
+
+    def __init__(self, model, block_dim: int | None = None) -> None:
+        self.model = model
+        dev = model.device
+        self.block_dim = int(block_dim) if block_dim else default_block_dim(dev)
+        monitored = np.flatnonzero(np.asarray(model.tet_strain_monitored_np) > 0).astype(np.int32)
+        self.num_monitored = len(monitored)
+        # max of safety_strain: an unmonitored tet contributes -1, an empty mesh leaves -1e30
+        self.strain_floor = -1.0 if self.num_monitored < model.num_tets else -1.0e30
+        pair_tet, corner_weight, offsets = grasp_pairs(model)
+        self.num_pairs = len(pair_tet)
+        G = int(model.num_grippers)
+        # sum_k m_k g per gripper (float64 on the host): the grasped nodes' weight the gripper also carries
+        grip = np.asarray(model.grasp_gripper_np, int)
+        mass = np.bincount(grip, weights=np.asarray(model.node_mass_np)[model.grasp_node_np], minlength=G)[:G]
+        weight = mass[:, None] * np.asarray(model.gravity, float)[None, :]
+        # Warp arrays of length >= 1 (the kernel reads none of the padding)
+        self._monitored = wp.array(np.append(monitored, 0)[: max(len(monitored), 1)], dtype=int, device=dev)
+        self._pair_tet = wp.array(np.append(pair_tet, 0)[: max(len(pair_tet), 1)], dtype=int, device=dev)
+        cw = corner_weight if len(pair_tet) else np.zeros((1, 4), np.float32)
+        self._corner_weight = wp.array(cw, dtype=wp.vec4, device=dev)
+        self._offsets = wp.array(offsets, dtype=int, device=dev)
+        self._weight = wp.array(weight.astype(np.float32).reshape(-1, 3) if G else np.zeros((1, 3), np.float32),
+                                dtype=wp.vec3, device=dev)  # fmt: skip
+
+    def launch(self, x: wp.array, peak_strain: wp.array, peak_force: wp.array) -> None:
+        """peak_strain (W,) and peak_force (W,) N for positions ``x`` (W, N) vec3, m. No host sync."""
+        m = self.model
+        W = x.shape[0]
+        if peak_strain.shape[0] != W or peak_force.shape[0] != W:
+            raise ValueError(f"peak arrays must have {W} entries, got {peak_strain.shape} and {peak_force.shape}")
+        wp.launch_tiled(
+            world_peaks_tiled, dim=[W], block_dim=self.block_dim,
+            inputs=[m.tets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus, m.poisson_ratio,
+                    self._monitored, self.num_monitored, self.strain_floor, self._pair_tet, self._corner_weight,
+                    self._offsets, self._weight, int(m.num_grippers), x],
+            outputs=[peak_strain, peak_force], device=m.device,
+        )  # fmt: skip

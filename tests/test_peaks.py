@@ -1,0 +1,205 @@
+"""XPBDSolver.world_peaks (sim/peaks.py, one launch) against the five-launch path it replaces in the MPPI
+rollout: compute_diagnostics + safety_strain + control.kernels.world_peaks.
+
+On CPU with one lane per world and with 8 cooperative lanes (``wp.config.enable_cpu_blocks``: the
+tile reductions really combine lanes), for the three scenes, 8 grippers and a node held by two of
+them; on CUDA (skipped without a device) with several block sizes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import warp as wp
+
+from control import kernels as K
+from sim.peaks import grasp_pairs
+from sim.scenes import make_scene
+from sim.solver import XPBDSolver
+from sim.types import make_control, make_state
+
+CUDA = wp.is_cuda_available()
+WORLDS = 3
+
+
+@pytest.fixture
+def cpu_blocks():
+    old = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    yield
+    wp.config.enable_cpu_blocks = old
+
+
+def _deformed(model, steps: int = 3):
+    """A solver and a state of WORLDS worlds whose grippers moved differently (world w by (w + 1) x push)."""
+    solver = XPBDSolver(model, substeps=2, iterations=2)
+    state, ctl = make_state(model, WORLDS), make_control(model, WORLDS)
+    g0 = ctl.gripper_targets.numpy()
+    push = np.array([0.003, -0.0015, 0.001], np.float32)
+    for k in range(1, steps + 1):
+        ctl.gripper_targets.assign(g0 + push * k * np.arange(1, WORLDS + 1, dtype=np.float32)[:, None, None])
+        solver.step(state, state, ctl, 0.05)
+    return solver, state
+
+
+def _old_peaks(solver, state):
+    """The rollout's former path: five launches, per-tet and per-gripper fields, then a max per world."""
+    dev = solver.model.device
+    _, force = solver.compute_diagnostics(state)
+    strain = solver.safety_strain(state)
+    s = wp.zeros(state.num_worlds, dtype=float, device=dev)
+    f = wp.zeros(state.num_worlds, dtype=float, device=dev)
+    wp.launch(K.world_peaks, dim=state.num_worlds, inputs=[strain, force], outputs=[s, f], device=dev)
+    return s.numpy(), f.numpy()
+
+
+def _new_peaks(solver, state, block_dim=None):
+    dev = solver.model.device
+    solver.peaks_block_dim = block_dim
+    s = wp.full(state.num_worlds, 123.0, dtype=float, device=dev)  # every entry must be written
+    f = wp.full(state.num_worlds, 123.0, dtype=float, device=dev)
+    solver.world_peaks(state, s, f)
+    return s.numpy(), f.numpy()
+
+
+def _check(solver, state, block_dim=None, rtol=1e-5):
+    s_ref, f_ref = _old_peaks(solver, state)
+    s, f = _new_peaks(solver, state, block_dim)
+    assert np.all(np.isfinite(s_ref)) and len(set(np.round(s_ref, 6))) == WORLDS  # distinct deformations
+    assert np.all(f_ref > 0.0) and len(set(np.round(f_ref, 6))) == WORLDS
+    np.testing.assert_allclose(s, s_ref, rtol=rtol, atol=1e-7)
+    # the force sums run in another order (per tet and lane instead of per node): rounding of the sum
+    np.testing.assert_allclose(f, f_ref, rtol=rtol, atol=rtol * f_ref.max())
+
+
+@pytest.mark.parametrize("scene", ["patch", "liver", "triangulation"])
+def test_world_peaks_match_the_diagnostics_path_on_cpu(scene):
+    model = make_scene(scene).build("cpu")
+    _check(*_deformed(model))
+
+
+@pytest.mark.parametrize("scene", ["patch", "liver", "triangulation"])
+def test_world_peaks_match_with_cooperative_cpu_lanes(scene, cpu_blocks):
+    # per-world material (P == W) checks the w % P indexing too
+    model = make_scene(scene).build("cpu").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
+    solver, state = _deformed(model)
+    _check(solver, state)  # 8 lanes (the CPU default with cpu blocks)
+    _check(solver, state, block_dim=3)  # lanes that own no tet of a gripper's list, uneven split
+
+
+def _regrouped(model, num_grippers: int):
+    """The model with its grasps dealt round-robin to ``num_grippers`` grippers, and grasp 0 also held by
+    the last gripper (a node two grippers share)."""
+    nodes = np.append(model.grasp_node_np, model.grasp_node_np[0]).astype(np.int32)
+    grip = np.append(np.arange(len(model.grasp_node_np)) % num_grippers, num_grippers - 1).astype(np.int32)
+    offset = np.vstack([model.grasp_offset_np, model.grasp_offset_np[:1]]).astype(np.float32)
+    dev = model.device
+    return dataclasses.replace(
+        model, num_grippers=num_grippers, grasp_node=wp.array(nodes, dtype=int, device=dev),
+        grasp_gripper=wp.array(grip, dtype=int, device=dev), grasp_offset=wp.array(offset, dtype=wp.vec3, device=dev),
+        grasp_node_np=nodes, grasp_gripper_np=grip, grasp_offset_np=offset,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("blocks", [False, True], ids=["one_lane", "cpu_blocks"])
+def test_world_peaks_with_eight_grippers_and_a_shared_node(blocks):
+    old = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = blocks
+    try:
+        base = make_scene("triangulation").build("cpu")
+        _, state = _deformed(base)  # deformed by the scene's 2 grippers; the peaks only read positions
+        model = _regrouped(base, 8)
+        solver = XPBDSolver(model, substeps=2, iterations=2)
+        pair_tet, weight, offsets = grasp_pairs(model)
+        assert np.all(np.diff(offsets) > 0)  # every gripper holds some tet
+        # every (grasp, tet with the grasped node) incidence is counted once, the shared node's twice
+        assert weight.sum() == sum(np.count_nonzero(model.tets_np == n) for n in model.grasp_node_np)
+        _check(solver, state)
+    finally:
+        wp.config.enable_cpu_blocks = old
+
+
+def test_grasp_pairs_refuses_a_gripper_the_model_lacks():
+    model = make_scene("patch").build("cpu")
+    bad = dataclasses.replace(model, grasp_gripper_np=model.grasp_gripper_np + 1)
+    with pytest.raises(ValueError, match="gripper"):
+        grasp_pairs(bad)
+
+
+def test_world_peaks_without_monitored_tets_is_the_old_floor():
+    model = make_scene("patch").build("cpu")
+    none = np.zeros(model.num_tets, np.float32)
+    model = dataclasses.replace(
+        model, tet_strain_monitored=wp.array(none, dtype=float), tet_strain_monitored_np=none > 0
+    )
+    solver, state = _deformed(model, steps=1)
+    s_ref, f_ref = _old_peaks(solver, state)
+    s, f = _new_peaks(solver, state)
+    np.testing.assert_array_equal(s, s_ref)  # -1: what the max of safety_strain gives
+    np.testing.assert_allclose(f, f_ref, rtol=1e-5, atol=1e-5 * f_ref.max())
+
+
+def test_mppi_rollout_peaks_are_the_diagnostics_peaks():
+    # after an iteration, the last rollout step's per-world peaks are those of the final predictor state
+    from control.mppi import MPPI, MPPIConfig
+    from control.task import Task
+
+    scene = make_scene("patch")
+    probe = scene.build("cpu")
+    p = scene.surface_vertices[np.argmin(np.linalg.norm(scene.surface_vertices - scene.gripper_points[0], axis=1))]
+    task = Task.from_points(scene, probe, p[None], (p + np.array([0.0, 0.01, 0.0]))[None])
+    mppi = MPPI(scene, task, MPPIConfig(rollouts=4, horizon=2, seed=3, noise_std=0.003), device="cpu")
+    plant = make_state(mppi.model, 1)
+    for _ in range(2):
+        mppi.command(plant)
+    s_ref, f_ref = _old_peaks(mppi.solver, mppi.state)
+    np.testing.assert_allclose(mppi._step_strain.numpy(), s_ref, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(mppi._step_force.numpy(), f_ref, rtol=1e-5, atol=1e-5 * f_ref.max())
+
+
+def test_world_peaks_kernel_compiles_for_hopper(tmp_path):
+    import sim.peaks as sp
+
+    module = wp.get_module(sp.__name__)
+    old = module.options.get("block_dim")
+    module.options["block_dim"] = sp.DEFAULT_CUDA_BLOCK_DIM
+    try:
+        paths = wp.compile_aot_module(sp, arch=90, module_dir=tmp_path, use_ptx=False)
+    except Exception as e:  # no NVRTC in this Warp build
+        pytest.skip(f"cannot compile CUDA here: {e}")
+    finally:
+        module.options["block_dim"] = old
+    assert paths and all(p.exists() and p.stat().st_size > 0 for p in paths)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("scene", ["patch", "liver", "triangulation"])
+@pytest.mark.parametrize("block_dim", [None, 32, 64, 256])
+def test_world_peaks_match_the_diagnostics_path_on_cuda(scene, block_dim):
+    model = make_scene(scene).build("cuda").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
+    solver, state = _deformed(model)
+    # the same operations; FMA contraction may differ between the two kernels
+    _check(solver, state, block_dim=block_dim)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_world_peaks_with_eight_grippers_on_cuda():
+    base = make_scene("triangulation").build("cuda")
+    _, state = _deformed(base)
+    _check(XPBDSolver(_regrouped(base, 8), substeps=2, iterations=2), state)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_world_peaks_replay_in_a_cuda_graph():
+    model = make_scene("liver").build("cuda")
+    solver, state = _deformed(model)
+    s_ref, f_ref = _new_peaks(solver, state)  # also loads the module before capture
+    s = wp.zeros(WORLDS, dtype=float, device="cuda")
+    f = wp.zeros(WORLDS, dtype=float, device="cuda")
+    with wp.ScopedCapture(device="cuda") as cap:
+        solver.world_peaks(state, s, f)
+    wp.capture_launch(cap.graph)
+    np.testing.assert_array_equal(s.numpy(), s_ref)
+    np.testing.assert_array_equal(f.numpy(), f_ref)
