@@ -12,8 +12,9 @@
 #   0. wheels from .whl into /tmp/site (trimesh, meshio, tyro + its needs), environment report
 #   1. pytest tests/test_gpu_path.py on CUDA (fused == parallel, graph replay, both fused variants)
 #   2. bench/bench_mppi.py --device cuda (patch + liver; M = 2 300 500 700 1000 4096; schedules parallel,
-#      fused, fused_shared, fused_shared_fast, fused_shared:64 (64 threads per world),
-#      fused_shared@112 (at most 112 registers per thread), one process each, merged)
+#      fused_shared, fused_shared_fast (fast math), fused_shared:32 / :128 (threads per world; the default is
+#      the largest colour rounded up to a warp), one process each, merged; GPU_SESSION_MPPI_RUNS overrides
+#      the list as "schedule|modes;...")
 #   3. tissue-mppi experiment --device cuda (patch + liver), through app.cmd_experiment directly
 #      (app.cli would import the web app and viser, which the GPU machine lacks)
 #   4. bench/bench_sim.py --device cuda --schedule parallel,fused
@@ -91,12 +92,12 @@ if [[ $TINY == 1 ]]; then
   SCENARIO_ARGS=(--max-iterations 2)
 else
   # schedule|modes: the predictor-only rows ("sim") for the baseline and the expected best only
-  MPPI_RUNS=("parallel|mppi sim" "fused|mppi" "fused_shared|mppi sim" "fused_shared_fast|mppi" "fused_shared:64|mppi"
-             "fused_shared@112|mppi")
+  MPPI_RUNS=${GPU_SESSION_MPPI_RUNS:-"parallel|mppi;fused_shared|mppi sim;fused_shared_fast|mppi sim;fused_shared:32|mppi;fused_shared:128|mppi"}
+  IFS=';' read -r -a MPPI_RUNS <<<"$MPPI_RUNS"
   MPPI_ARGS=(--rollouts 2 300 500 700 1000 4096 --reps 30)
   SIM_ARGS=(--worlds 1,300,700,4096 --min-time 0.3 --schedule parallel,fused)
   # only the CUDA tests: the kit's warp has no CPU compiler (warp-clang) on the GPU machine
-  PYTEST_ARGS=(tests/test_gpu_path.py -k on_cuda)
+  PYTEST_ARGS=(tests/test_gpu_path.py tests/test_peaks.py -k "on_cuda or cuda_graph")
   SCENARIO_ARGS=()
   PLAIN_REPEATS=${GPU_SESSION_PLAIN_REPEATS:-1}; SWEEP=(300 500 700); SWEEP_REPEATS=1
 fi
