@@ -6,7 +6,6 @@ Arrays: nodes (N, 3) float64 in m, tets (T, 4) int with positive orientation
 
 from __future__ import annotations
 
-import heapq
 import itertools
 from dataclasses import dataclass
 
@@ -106,68 +105,25 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     return faces[np.sort(idx[counts == 1])]
 
 
-def colour_elements(elements: np.ndarray, balance: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Graph colouring of elements so that no two elements of one colour share a node.
+def colour_elements(elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy graph colouring: no two elements of one colour share a node.
 
-    DSATUR (Brelaz 1979): colour next the element whose neighbours already use the most distinct colours
-    (ties: most neighbours), with the smallest free colour. On the liver it needs 26 colours where
-    first-fit greedy needed 31 (the bound is the largest node degree, 24). Every colour is one barrier
-    phase of a Gauss-Seidel sweep, and its size sets the threads per world of the fused GPU schedule, so
-    ``balance`` then moves elements from colours above the mean size to smaller colours where no
-    neighbour has that colour (liver: largest colour 59 instead of 84, so 64 threads per world suffice).
-
-    Args:
-        elements: (E, k) int node indices per element (repeated indices allowed).
     Returns ``order`` (E,) (element indices sorted by colour) and ``offsets`` (C + 1,).
     """
-    elements = np.asarray(elements, np.int64)
-    num = len(elements)
-    if num == 0:
+    if len(elements) == 0:
         return np.zeros(0, int), np.zeros(1, int)
-    # conflict graph: element -> elements sharing one of its nodes
-    flat = elements.ravel()
-    owner = np.repeat(np.arange(num), elements.shape[1])
-    by_node = np.argsort(flat, kind="stable")
-    starts = np.searchsorted(flat[by_node], np.arange(int(flat.max()) + 2))
-    neighbours = []
+    node_colours: dict[int, set[int]] = {}
+    colour = np.empty(len(elements), int)
     for e, nodes in enumerate(elements):
-        near = set()
+        used: set[int] = set()
         for n in nodes:
-            near.update(owner[by_node[starts[n] : starts[n + 1]]].tolist())
-        near.discard(e)
-        neighbours.append(np.fromiter(near, int, len(near)))
-    degree = [len(a) for a in neighbours]
-    colour = np.full(num, -1)
-    saturation: list[set[int]] = [set() for _ in range(num)]
-    heap = [(0, -degree[e], e) for e in range(num)]  # (-saturation, -degree, element), lazily updated
-    heapq.heapify(heap)
-    while heap:
-        neg_sat, _, e = heapq.heappop(heap)
-        if colour[e] >= 0 or -neg_sat != len(saturation[e]):
-            continue  # stale entry
+            used |= node_colours.get(int(n), set())
         c = 0
-        while c in saturation[e]:
+        while c in used:
             c += 1
         colour[e] = c
-        for f in neighbours[e]:
-            if colour[f] < 0 and c not in saturation[f]:
-                saturation[f].add(c)
-                heapq.heappush(heap, (-len(saturation[f]), -degree[f], f))
-    if balance:
-        size = np.bincount(colour)
-        cap = -(-num // len(size))
-        for e in np.argsort(-size[colour], kind="stable"):  # elements of the largest colours first
-            if size[colour[e]] <= cap:
-                continue
-            used = set(colour[neighbours[e]].tolist())
-            for c in np.argsort(size, kind="stable"):
-                if size[c] >= cap:
-                    break
-                if c not in used:
-                    size[colour[e]] -= 1
-                    size[c] += 1
-                    colour[e] = c
-                    break
+        for n in nodes:
+            node_colours.setdefault(int(n), set()).add(c)
     order = np.argsort(colour, kind="stable")
     offsets = np.concatenate([[0], np.cumsum(np.bincount(colour))])
     return order, offsets

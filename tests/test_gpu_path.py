@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import warp as wp
@@ -110,6 +112,10 @@ def test_fused_shared_refuses_a_mesh_too_large_for_shared_memory():
 def test_fused_matches_parallel_on_cuda(scene, shared, fast, regs):
     model = make_scene(scene).build("cuda").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
     planar = make_scene(scene).planar
+    if planar:
+        # the patch slides on its support: with friction each node's stick / slip decision hinges on rounding
+        # (measured on an H100: 4.8e-6 m apart after 3 steps, 1.3e-4 of the motion), so compare frictionless
+        model = dataclasses.replace(model, support_friction=0.0)
     x_ref, _ = _run(model, "parallel", "cuda", planar=planar)
     x, _ = _run(model, "fused", "cuda", shared=shared, fast=fast, max_registers=regs, planar=planar)
     moved = np.abs(x_ref - model.rest_positions_np).max()

@@ -98,7 +98,7 @@ def test_uniaxial_stretch_lateral_contraction_matches_poisson_ratio(stretched_ba
     # uniaxial stress: eps_lateral = -nu eps_axial  (small strain, far from the clamped ends)
     assert -lateral / axial == pytest.approx(nu, rel=0.10)
     # the middle strains more than the 1 % mean (the clamped ends cannot contract): P1 FEM on the same
-    # mesh gives 1.03 % (nu 0.3) and 1.10 % (nu 0.45)
+    # mesh gives 1.029 % (nu 0.3) and 1.096 % (nu 0.45), this solver (10 x 2 at h = 1 ms) 1.030 % and 1.098 %
     fixed = np.where(rest[:, 0] < 1e-9)[0]
     end = np.where(rest[:, 0] > BAR_L - 1e-9)[0]
     disp = np.zeros((len(fixed) + len(end), 3))
