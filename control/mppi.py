@@ -22,6 +22,7 @@ import warp as wp
 
 from control import kernels as K
 from control.task import Task
+from control.weights import launch_importance_weights
 from sim.scenes import Scene
 from sim.solver import XPBDSolver, reset_worlds
 from sim.types import Control, State, make_state
@@ -306,11 +307,8 @@ class MPPI:
                             self._strain_bias, self._plant_strain],
                     outputs=[self._peak_strain, self._peak_force, self._cost, self._predicted_strain], device=dev,
                 )  # fmt: skip
-        wp.launch(
-            K.importance_weights, dim=1,
-            inputs=[float(cfg.temperature), self._ess_target, self._adaptive, self._hold, self._cost],
-            outputs=[self._weights, self._stats], device=dev,
-        )  # fmt: skip
+        launch_importance_weights(cfg.temperature, self._ess_target, self._adaptive, self._hold, self._cost,
+                                  self._weights, self._stats)  # fmt: skip
         wp.launch(
             K.update_nominal, dim=(H, G), inputs=[float(cfg.rate_limit), self._weights, self._eps],
             outputs=[self._nominal], device=dev,

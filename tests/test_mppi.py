@@ -9,7 +9,7 @@ import pytest
 import warp as wp
 
 from control import MPPI, MPPIConfig, Plant, Task
-from control import kernels as K
+from control.weights import launch_importance_weights
 from sim import make_scene
 from sim.types import make_control, make_state
 
@@ -43,8 +43,7 @@ def _weights(costs, temperature=1.0, adaptive=0, ess=4.0, skip=-1):
     cost = wp.array(np.asarray(costs, np.float32), dtype=float, device="cpu")
     w = wp.zeros(len(costs), dtype=float, device="cpu")
     stats = wp.zeros(8, dtype=float, device="cpu")
-    wp.launch(K.importance_weights, dim=1, inputs=[temperature, ess, adaptive, skip, cost], outputs=[w, stats],
-              device="cpu")  # fmt: skip
+    launch_importance_weights(temperature, ess, adaptive, skip, cost, w, stats)
     return w.numpy().astype(np.float64), stats.numpy()
 
 
