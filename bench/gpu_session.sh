@@ -134,7 +134,8 @@ if label:
     def _init_fused(self, model, *args, schedule=None, **kw):
         _init(self, model, *args, schedule=schedule, **kw)
         if schedule is None and wp.get_device(model.device).is_cuda and self.method == "gauss_seidel":
-            self.schedule, self.fused_shared = "fused", label == "fused_shared"
+            self.schedule, self.fused_shared = "fused", label.startswith("fused_shared")
+            self.fused_fast_math = label.endswith("_fast")
     S.XPBDSolver.__init__ = _init_fused
     print(f"experiment: CUDA solvers use schedule {label} (session override of the default)", flush=True)
 from app.cmd_experiment import experiment_cmd

@@ -11,8 +11,9 @@ the very ``@wp.func`` functions of ``sim/kernels.py``, in the same colour order,
 the serial / parallel Gauss-Seidel result to rounding (bit-identical on CPU).
 
 State stays in global memory (a world is a few kB and stays in L1/L2), or, with
-``solver.fused_shared = True``, the positions (the data every phase reads and writes) sit in the
-block's shared memory for the step (``step_worlds_fused_shared``). The barrier is
+``solver.fused_shared = True``, the positions (the data every phase reads and writes) and, where they
+fit as well, the XPBD multipliers sit in the block's shared memory for the step
+(``step_worlds_fused_shared``). The barrier is
 ``__syncthreads()`` on CUDA; on CPU it is Warp's cooperative-fiber barrier when
 ``wp.config.enable_cpu_blocks`` is True (that is how the tests check the barriers), otherwise the
 CPU block has one lane and the kernel is the serial kernel.
@@ -40,6 +41,7 @@ def block_sync():
 
 
 SHARED_NODE_CAPACITY = 2048  # nodes whose positions fit the static shared buffer (24 kB per block)
+SHARED_BYTES = wp.constant(SHARED_NODE_CAPACITY * 12)
 
 
 @wp.func_native(
@@ -222,15 +224,23 @@ def step_worlds_fused_shared(
     lambdas: wp.array2d(dtype=wp.vec2),
 ):
     """As ``step_worlds_fused``, with the world's positions in the block's shared memory during the
-    step (loaded first, stored back last). The view ``xs`` is offset so that ``xs[w, i]`` is shared
+    step (loaded first, stored back last), and the multipliers too where both fit (liver: 6 + 12 kB). The view ``xs`` is offset so that ``xs[w, i]`` is shared
     element ``i``: the element operations index it exactly as the global array. Needs
     ``num_nodes <= SHARED_NODE_CAPACITY``."""
     w, lane = wp.tid()
     nb = wp.block_dim()
     num_worlds = x.shape[0]
     num_nodes = x.shape[1]
-    base = shared_positions_ptr() - wp.uint64(w * num_nodes * 12)  # 12 bytes per vec3
-    xs = wp.array(ptr=base, shape=(num_worlds, num_nodes), dtype=wp.vec3)
+    num_tets = lambdas.shape[1]
+    shared = shared_positions_ptr()
+    xs = wp.array(ptr=shared - wp.uint64(w * num_nodes * 12), shape=(num_worlds, num_nodes), dtype=wp.vec3)
+    # the XPBD multipliers are scratch of one substep (zeroed at its start): where they fit, they live in
+    # the shared buffer after the positions, sparing every projection a round trip to L2
+    lam = lambdas
+    lam_offset = (num_nodes * 12 + 7) // 8 * 8
+    if lam_offset + num_tets * 8 <= SHARED_BYTES:
+        lam = wp.array(ptr=shared + wp.uint64(lam_offset) - wp.uint64(w * num_tets * 8),
+                       shape=(num_worlds, num_tets), dtype=wp.vec2)  # fmt: skip
     for i in range(lane, num_nodes, nb):
         xs[w, i] = x[w, i]
     block_sync()
@@ -238,7 +248,7 @@ def step_worlds_fused_shared(
         w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, tets,
         tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
-        gripper_start, gripper_end, xs, v, x_prev, lambdas,
+        gripper_start, gripper_end, xs, v, x_prev, lam,
     )  # fmt: skip
     for i in range(lane, num_nodes, nb):
         x[w, i] = xs[w, i]
