@@ -224,8 +224,9 @@ def step_worlds_fused_shared(
     lambdas: wp.array2d(dtype=wp.vec2),
 ):
     """As ``step_worlds_fused``, with the world's positions in the block's shared memory during the
-    step (loaded first, stored back last), and the multipliers too where both fit (liver: 6 + 12 kB). The view ``xs`` is offset so that ``xs[w, i]`` is shared
-    element ``i``: the element operations index it exactly as the global array. Needs
+    step (loaded first, stored back last), and the multipliers too where both fit (liver: 6 + 12 kB).
+    The view ``xs`` is offset so that ``xs[w, i]`` is shared element ``i``: the element operations index
+    it exactly as the global array. Needs
     ``num_nodes <= SHARED_NODE_CAPACITY``."""
     w, lane = wp.tid()
     nb = wp.block_dim()
