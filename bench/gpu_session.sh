@@ -35,8 +35,10 @@ exec > >(tee -a "$OUT/session.log") 2>&1
 
 left() { echo $((BUDGET_S - ($(date +%s) - START))); }
 pct() { echo $(( $(left) * $1 / 100 )); }  # seconds: this percentage of the time left
+STEPS=${GPU_SESSION_STEPS:-pytest bench_mppi experiment_patch experiment_liver bench_sim}  # the steps to run
 step() {  # step NAME SECONDS CMD...: run CMD with a timeout of SECONDS (at most the time left), log its status
   local name=$1 budget=$2; shift 2
+  if ! grep -qw -- "${name%% *}" <<<"$STEPS"; then echo "=== $name: not in GPU_SESSION_STEPS"; return; fi
   (( budget > $(left) )) && budget=$(left)
   if (( budget < 10 )); then echo "=== $name: SKIPPED (no time left)"; echo "$name skipped" >> "$WORK/status"; return; fi
   echo "=== $name (timeout ${budget}s) $(date -u +%T)"
