@@ -1,0 +1,95 @@
+"""Closed-loop runs of shipped scenarios under several controller settings: which settings converge.
+
+Each ``--config`` is a JSON object of ``control.mppi.MPPIConfig`` fields applied on top of the device's
+defaults (``MPPIConfig.for_device``) and the scenario's own settings, e.g.
+``--config '{}' '{"noise_std": 0.0006}' '{"noise_std": 0.0006, "ess_fraction": 0.05}'``.
+Prints one line per run as it finishes and a summary table per setting (successes, median iterations,
+worst final error, peak plant strain against its limit); ``--out`` writes every run as JSON.
+
+    python bench/controller_sweep.py --device cuda --scenarios patch_1 patch_2 liver_1 --seeds 3 \
+        --config '{}' '{"noise_std": 0.0006}'
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import control.runner as runner  # noqa: E402
+from control.scenario import load_scenario  # noqa: E402
+
+
+def run_with(overrides: dict, scenario):
+    """One closed-loop run with MPPIConfig ``overrides`` (SI units, as the dataclass)."""
+    build = runner.build_scenario
+
+    def patched(sc):
+        scene, plant, task, config = build(sc)
+        return scene, plant, task, dataclasses.replace(config, **overrides)
+
+    runner.build_scenario = patched
+    try:
+        return runner.run_scenario(scenario)
+    finally:
+        runner.build_scenario = build
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--scenarios", nargs="+", default=["patch_1", "patch_2", "patch_3", "patch_4"])
+    p.add_argument("--seeds", type=int, default=2, help="seeds 0 .. N-1 per scenario")
+    p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument("--config", nargs="+", default=["{}"], help="JSON objects of MPPIConfig overrides")
+    p.add_argument("--fast-math", action="store_true", help="CUDA fused solvers compiled with fast math")
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args()
+    if args.fast_math:
+        import sim.solver as S
+
+        init = S.XPBDSolver.__init__
+
+        def init_fast(self, *a, **kw):
+            init(self, *a, **kw)
+            self.fused_fast_math = True
+
+        S.XPBDSolver.__init__ = init_fast
+    rows = []
+    for text in args.config:
+        overrides = json.loads(text)
+        for name in args.scenarios:
+            for seed in range(args.seeds):
+                sc = load_scenario(name).with_overrides(seed=seed, max_iterations=args.max_iterations,
+                                                        device=args.device)  # fmt: skip
+                r = run_with(overrides, sc)
+                row = {"config": text, "scenario": name, "seed": seed, "success": r.success, "iterations": r.iterations,
+                       "final_error_mm": max(r.final_error_mm), "peak_strain": r.peak_strain,
+                       "strain_limit": r.strain_limit, "peak_force_n": r.peak_gripper_force_n,
+                       "force_limit_n": r.force_limit_n, "s_per_iteration": r.time_per_iteration_s}  # fmt: skip
+                rows.append(row)
+                print(f"{text} {name} seed {seed}: {'ok' if r.success else 'FAIL'} {r.iterations} it, "
+                      f"{row['final_error_mm']:.2f} mm, strain {r.peak_strain:.3f}/{r.strain_limit:.2f}, "
+                      f"force {r.peak_gripper_force_n:.2f}/{r.force_limit_n:.0f} N", flush=True)  # fmt: skip
+    print(f"\n| config ({args.device}{', fast math' if args.fast_math else ''}) | scenario | success | "
+          "median it | worst error mm | peak strain / limit |")
+    print("|---|---|---|---|---|---|")
+    for text in args.config:
+        for name in args.scenarios:
+            rs = [r for r in rows if r["config"] == text and r["scenario"] == name]
+            ok = sum(r["success"] for r in rs)
+            print(f"| `{text}` | {name} | {ok}/{len(rs)} | {np.median([r['iterations'] for r in rs]):.0f} | "
+                  f"{max(r['final_error_mm'] for r in rs):.2f} | {max(r['peak_strain'] for r in rs):.3f} / "
+                  f"{rs[0]['strain_limit']:.2f} |")  # fmt: skip
+    if args.out:
+        args.out.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
