@@ -79,6 +79,9 @@ class XPBDSolver:
         from sim.solver_gpu import SHARED_NODE_CAPACITY
 
         self.fused_shared = not on_cpu and model.num_nodes <= SHARED_NODE_CAPACITY
+        # fast math on CUDA (approximate division and square roots): 37% off the liver MPPI iteration on an
+        # H100 (bench/results), results within rounding of the IEEE kernels (tests/test_gpu_path.py)
+        self.fused_fast_math = not on_cpu
         self._scratch: dict[int, _Scratch] = {}
         self._gravity = wp.vec3(*model.gravity)
         counts = np.bincount(model.tets_np.ravel(), minlength=model.num_nodes).astype(np.float32)

@@ -339,10 +339,10 @@ class FusedStepper:
 def step_fused(solver, num_worlds: int, h: float, s, grip_end, x, v) -> None:
     """The ``schedule="fused"`` body of ``XPBDSolver.step`` (called from sim/solver.py).
 
-    Optional solver attributes: ``fused_block_dim`` (threads per world; default from the colours),
-    ``fused_shared`` (positions in shared memory; default False), ``fused_fast_math`` (the kernels
-    compiled with fast math; default False) and ``fused_max_registers`` (a register cap per thread;
-    default none)."""
+    Solver attributes: ``fused_block_dim`` (threads per world; default from the colours),
+    ``fused_shared`` (positions in shared memory; ``XPBDSolver`` sets it on CUDA where a world fits),
+    ``fused_fast_math`` (the kernels compiled with fast math; set on CUDA) and ``fused_max_registers``
+    (a register cap per thread; default none)."""
     key = (
         id(solver.model),
         getattr(solver, "fused_block_dim", None),
