@@ -48,19 +48,19 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=2, help="seeds 0 .. N-1 per scenario")
     p.add_argument("--max-iterations", type=int, default=100)
     p.add_argument("--config", nargs="+", default=["{}"], help="JSON objects of MPPIConfig overrides")
-    p.add_argument("--fast-math", action="store_true", help="CUDA fused solvers compiled with fast math")
+    p.add_argument("--ieee", action="store_true", help="CUDA fused solvers without fast math (the default uses it)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
-    if args.fast_math:
+    if args.ieee:
         import sim.solver as S
 
         init = S.XPBDSolver.__init__
 
-        def init_fast(self, *a, **kw):
+        def init_ieee(self, *a, **kw):
             init(self, *a, **kw)
-            self.fused_fast_math = True
+            self.fused_fast_math = False
 
-        S.XPBDSolver.__init__ = init_fast
+        S.XPBDSolver.__init__ = init_ieee
     rows = []
     for text in args.config:
         overrides = json.loads(text)
@@ -77,7 +77,7 @@ def main() -> None:
                 print(f"{text} {name} seed {seed}: {'ok' if r.success else 'FAIL'} {r.iterations} it, "
                       f"{row['final_error_mm']:.2f} mm, strain {r.peak_strain:.3f}/{r.strain_limit:.2f}, "
                       f"force {r.peak_gripper_force_n:.2f}/{r.force_limit_n:.0f} N", flush=True)  # fmt: skip
-    print(f"\n| config ({args.device}{', fast math' if args.fast_math else ''}) | scenario | success | "
+    print(f"\n| config ({args.device}{', IEEE' if args.ieee else ''}) | scenario | success | "
           "median it | worst error mm | peak strain / limit |")
     print("|---|---|---|---|---|---|")
     for text in args.config:
