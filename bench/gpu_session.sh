@@ -101,7 +101,7 @@ else
   # only the CUDA tests: the kit's warp has no CPU compiler (warp-clang) on the GPU machine
   PYTEST_ARGS=(tests/test_gpu_path.py tests/test_peaks.py -k "on_cuda or cuda_graph")
   SCENARIO_ARGS=()
-  PLAIN_REPEATS=${GPU_SESSION_PLAIN_REPEATS:-1}; SWEEP=(300 500 700); SWEEP_REPEATS=1
+  PLAIN_REPEATS=${GPU_SESSION_PLAIN_REPEATS:-1}; SWEEP=(300 500 700); SWEEP_REPEATS=${GPU_SESSION_SWEEP_REPEATS:-1}
 fi
 
 # ---- 1. correctness on the device --------------------------------------------------------------
