@@ -314,6 +314,111 @@ def update_nominal(
 
 
 @wp.kernel
+def update_sensitivity(
+    # Params:
+    min_step: float,
+    memory: float,
+    strain_drift0: float,
+    force_drift0: float,
+    # Data in:
+    plant_peaks: wp.array(dtype=float),
+    gripper_now: wp.array2d(dtype=wp.vec3),
+    counter: wp.array(dtype=int),
+    # Data in/out:
+    sensitivity: wp.array(dtype=float),
+    gripper_prev: wp.array(dtype=wp.vec3),
+):
+    """Online affine bound on how much the plant's peak strain and gripper force grow in one step (one thread).
+
+    Model: s_next - s <= L_s d + c_s, with d = sqrt(sum_g |p_g - p_g,prev|^2) the grippers' actual displacement
+    over the step (m; whatever moved them) and s the plant's measured peak strain (``plant_peaks`` = [s, f N]
+    now; the previous values are kept here). Each iteration, with ds = s - s_prev:
+    L_s <- max(memory L_s, max(0, ds) / d) from steps with d >= ``min_step`` (else L_s <- memory L_s), then
+    c_s <- max(c0, memory c_s, ds - L_s d): the rate (1/m) is learnt from real moves, the additive part
+    (the plant's own relaxation, the peak moving to another tet) from what the rate does not explain;
+    c0 = ``strain_drift0`` is its floor. Force likewise (N/m, N). Upper envelopes that forget at ``memory``
+    per iteration. ``sensitivity`` = [s_prev, f_prev, L_s, L_f, c_s, c_f]; nothing is learnt while ``counter``
+    is 0 (the first iteration after a reset).
+    """
+    d2 = wp.float32(0.0)
+    for g in range(gripper_prev.shape[0]):
+        dp = gripper_now[0, g] - gripper_prev[g]
+        d2 += wp.dot(dp, dp)
+        gripper_prev[g] = gripper_now[0, g]
+    d = wp.sqrt(d2)
+    s = plant_peaks[0]
+    f = plant_peaks[1]
+    if counter[0] > 0:
+        ds = s - sensitivity[0]
+        df = f - sensitivity[1]
+        ls = memory * sensitivity[2]
+        lf = memory * sensitivity[3]
+        if d >= min_step:
+            ls = wp.max(ls, wp.max(ds, 0.0) / d)
+            lf = wp.max(lf, wp.max(df, 0.0) / d)
+        sensitivity[2] = ls
+        sensitivity[3] = lf
+        sensitivity[4] = wp.max(wp.max(strain_drift0, memory * sensitivity[4]), ds - ls * d)
+        sensitivity[5] = wp.max(wp.max(force_drift0, memory * sensitivity[5]), df - lf * d)
+    sensitivity[0] = s
+    sensitivity[1] = f
+
+
+@wp.func
+def barrier_scale(gap: float, rate: float, sensitivity: float, drift: float, step: float) -> float:
+    """Largest a in [0, 1] with sensitivity * a * step + drift <= rate * gap (0 if even holding still is not)."""
+    room = rate * gap - drift
+    if room < 0.0:
+        return 0.0
+    grow = sensitivity * step
+    if grow <= room:
+        return 1.0
+    return room / grow
+
+
+@wp.kernel
+def safety_filter(
+    # Model:
+    workspace_lo: wp.vec3,
+    workspace_hi: wp.vec3,
+    # Params:
+    rate: float,
+    strain_limit: float,
+    force_limit: float,
+    use_force: int,
+    # Data in:
+    plant_peaks: wp.array(dtype=float),
+    sensitivity: wp.array(dtype=float),
+    gripper_start: wp.array2d(dtype=wp.vec3),
+    nominal: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    scale: wp.array(dtype=float),
+    stats: wp.array(dtype=float),
+):
+    """Safety filter on the applied control (one thread): a discrete-time barrier on the strain and force limits.
+
+    With h = s_lim - s the plant's remaining strain margin and the step u_0 (all grippers, after the workspace
+    clamp, length d in m), the step is scaled by the largest a in [0, 1] with L_s a d + c_s <= rate h, where
+    s_next - s <= L_s d + c_s is the measured bound of ``update_sensitivity``. While the bound holds,
+    h_next >= (1 - rate) h: the strain approaches s_lim - c_s / rate geometrically and holding still there
+    (a = 0) stays under the limit; a rate above the bound has a factor 1 / rate of headroom. Force likewise
+    (``use_force``). Writes a to ``scale[0]`` and ``stats`` [6] = a, [7] = L_s.
+    """
+    d2 = wp.float32(0.0)
+    for g in range(nominal.shape[1]):
+        p = gripper_start[0, g]
+        u = clamp_box(p + nominal[0, g], workspace_lo, workspace_hi) - p
+        d2 += wp.dot(u, u)
+    d = wp.sqrt(d2)
+    a = barrier_scale(strain_limit - plant_peaks[0], rate, sensitivity[2], sensitivity[4], d)
+    if use_force != 0:
+        a = wp.min(a, barrier_scale(force_limit - plant_peaks[1], rate, sensitivity[3], sensitivity[5], d))
+    scale[0] = a
+    stats[6] = a
+    stats[7] = sensitivity[2]
+
+
+@wp.kernel
 def command_and_shift(
     # Model:
     workspace_lo: wp.vec3,
@@ -322,6 +427,7 @@ def command_and_shift(
     fill_last: int,
     # Data in:
     gripper_start: wp.array2d(dtype=wp.vec3),
+    scale: wp.array(dtype=float),
     # Data in/out:
     nominal: wp.array2d(dtype=wp.vec3),
     # Data out:
@@ -329,11 +435,15 @@ def command_and_shift(
     last_control: wp.array(dtype=wp.vec3),
     counter: wp.array(dtype=int),
 ):
-    """Apply u_0 (Nc = 1): command = clamp(p + u_0) to the workspace; shift u_t <- u_{t+1} (warm start),
-    the last entry kept (``fill_last``) or zeroed. Gripper 0's thread advances the sampling counter."""
+    """Apply u_0 (Nc = 1): command = clamp(p + u_0) to the workspace, the step scaled by ``scale[0]`` (the
+    safety filter's a; 1: as planned); shift u_t <- u_{t+1} (warm start), the last entry kept (``fill_last``)
+    or zeroed. Gripper 0's thread advances the sampling counter."""
     g = wp.tid()
     p = gripper_start[0, g]
     target = clamp_box(p + nominal[0, g], workspace_lo, workspace_hi)
+    a = scale[0]
+    if a < 1.0:
+        target = p + (target - p) * a
     command[g] = target
     last_control[g] = target - p
     horizon = nominal.shape[0]

@@ -28,6 +28,11 @@ from sim.solver import XPBDSolver, reset_worlds
 from sim.types import Control, State, make_state
 
 SHIFT_FILLS = ("last", "zero")
+# safety filter (kernels.update_sensitivity): strain / force rates are learnt from steps of at least this fraction
+# of the rate limit (smaller ones mostly show the plant's own drift, learnt as the additive part, whose floor is
+# this fraction of the limit)
+MIN_MEASURED_STEP = 0.25
+MIN_DRIFT = 0.005
 
 
 @dataclass
@@ -53,6 +58,10 @@ class MPPIConfig:
     mismatched model (0: off), see ``kernels.integrate_goal_offset``.
     drift_correction: the last rollout holds the grippers still; every rollout's targets, strain and force
     are taken relative to it and added to the plant's measured values (removes the predictor's free drift).
+    safety_filter: scale the applied control back so that the plant's measured strain and gripper force approach
+    their limits at most geometrically (a discrete-time barrier on the measured rates, see
+    ``kernels.safety_filter``); filter_rate: the fraction of the remaining margin one step may use (0, 1];
+    sensitivity_memory: per-iteration forgetting of the measured rate bound (``kernels.update_sensitivity``).
     use_cuda_graph: capture the iteration (default: on CUDA).
     """
 
@@ -78,6 +87,9 @@ class MPPIConfig:
     drift_correction: bool = True
     integral_radius: float = 0.006
     integral_cap: float = 0.006
+    safety_filter: bool = True
+    filter_rate: float = 0.5
+    sensitivity_memory: float = 0.98
     use_cuda_graph: bool | None = None
 
     def __post_init__(self) -> None:
@@ -88,7 +100,8 @@ class MPPIConfig:
             "rate_limit": self.rate_limit > 0, "substeps": self.substeps >= 1, "iterations": self.iterations >= 1,
             "stiffness_scale": self.stiffness_scale > 0, "strain_correction": 0 <= self.strain_correction <= 1,
             "integral_gain": 0 <= self.integral_gain <= 1, "integral_radius": self.integral_radius > 0,
-            "integral_cap": self.integral_cap >= 0,
+            "integral_cap": self.integral_cap >= 0, "filter_rate": 0 < self.filter_rate <= 1,
+            "sensitivity_memory": 0 <= self.sensitivity_memory <= 1,
             "shift_fill": self.shift_fill in SHIFT_FILLS,
         }  # fmt: skip
         allowed = {
@@ -96,6 +109,7 @@ class MPPIConfig:
             "noise_std": ">= 0 m", "noise_beta": "in [0, 1)", "rate_limit": "> 0 m", "substeps": ">= 1",
             "iterations": ">= 1", "stiffness_scale": "> 0", "strain_correction": "in [0, 1]",
             "integral_gain": "in [0, 1]", "integral_radius": "> 0 m", "integral_cap": ">= 0 m",
+            "filter_rate": "in (0, 1]", "sensitivity_memory": "in [0, 1]",
             "shift_fill": f"one of {SHIFT_FILLS}",
         }  # fmt: skip
         for key, ok in checks.items():
@@ -113,11 +127,11 @@ class MPPIConfig:
 
     def plain(self) -> MPPIConfig:
         """The same budget with eqs. (11)-(14) exactly: i.i.d. noise, fixed lambda, no nominal sample,
-        zero-filled shift."""
+        zero-filled shift, no safety filter."""
         return dataclasses.replace(
             self, adaptive_temperature=False, noise_beta=0.0, zero_sample=False, shift_fill="zero",
-            strain_correction=0.0, integral_gain=0.0, drift_correction=False,
-        )
+            strain_correction=0.0, integral_gain=0.0, drift_correction=False, safety_filter=False,
+        )  # fmt: skip
 
 
 class MPPI:
@@ -138,6 +152,10 @@ class MPPI:
         base = scene.build(device=device, gravity=cfg.gravity)
         self.model = base.with_material(youngs_modulus=cfg.stiffness_scale * scene.material.youngs_modulus)
         self.solver = XPBDSolver(self.model, substeps=cfg.substeps, iterations=cfg.iterations)
+        # the safety filter measures the plant's strain and gripper force with the plant's own material and gravity
+        # (the predictor's E is stiffness_scale x that: its forces on the plant's positions are scaled too)
+        self._plant_model = base if cfg.gravity else scene.build(device=device)
+        self._plant_solver = XPBDSolver(self._plant_model, substeps=1, iterations=1)
         M, H, G = cfg.rollouts, cfg.horizon, self.model.num_grippers
         if G == 0:
             raise ValueError("the scene has no gripper to control")
@@ -170,6 +188,11 @@ class MPPI:
         self._step_strain = wp.zeros(M, dtype=float, device=dev)
         self._step_force = wp.zeros(M, dtype=float, device=dev)
         self._plant_strain = wp.zeros(2, dtype=float, device=dev)  # [peak strain, peak gripper force N]
+        self._plant_peaks = wp.zeros(2, dtype=float, device=dev)  # the same with the plant's material (filter)
+        # [s_prev, f_prev N, L_s 1/m, L_f N/m, c_s, c_f N]
+        self._sensitivity = wp.zeros(6, dtype=float, device=dev)
+        self._gripper_prev = wp.zeros(G, dtype=wp.vec3, device=dev)
+        self._filter_scale = wp.ones(1, dtype=float, device=dev)
         # branches settled here
         self._adaptive = int(cfg.adaptive_temperature)
         self._zero_sample = int(cfg.zero_sample)
@@ -177,12 +200,15 @@ class MPPI:
         self._ess_target = float(cfg.ess_fraction * M)
         self._hold = M - 1 if cfg.drift_correction else -1
         self._correct_strain = cfg.safety and cfg.zero_sample and cfg.strain_correction > 0 and self._hold < 0
+        self._filter = cfg.safety and cfg.safety_filter
         w = task.weights
         self._strain_soft = float(task.strain_margin * task.strain_limit)
         finite_force = np.isfinite(task.force_limit)
         self._force_limit = float(task.force_limit) if finite_force else 1.0
         self._force_soft = float(task.strain_margin * task.force_limit) if finite_force else 1.0
         self._force_weight = float(w.force) if finite_force else 0.0
+        self._drift0 = (float(MIN_DRIFT * task.strain_limit), float(MIN_DRIFT * self._force_limit))
+        self._sensitivity.assign(np.array([0.0, 0.0, 0.0, 0.0, *self._drift0], np.float32))
         self._use_graph = wp.get_device(dev).is_cuda if cfg.use_cuda_graph is None else bool(cfg.use_cuda_graph)
         if self._use_graph and not wp.get_device(dev).is_cuda:
             raise ValueError("use_cuda_graph needs a CUDA device")
@@ -208,6 +234,8 @@ class MPPI:
         self._counter.zero_()
         self._strain_bias.zero_()
         self._goal_offset.zero_()
+        self._sensitivity.assign(np.array([0.0, 0.0, 0.0, 0.0, *self._drift0], np.float32))
+        self._filter_scale.fill_(1.0)
         self.iteration = 0
 
     def nominal(self) -> np.ndarray:
@@ -249,6 +277,7 @@ class MPPI:
             "cost_min": float(s[0]), "cost_mean": float(s[1]), "temperature": float(s[2]),
             "ess": float(s[3]), "invalid_rollouts": float(s[4]), "cost_sample0": float(s[5]),
             "strain_bias": float(self._strain_bias.numpy()[0]) if self._correct_strain else 0.0,
+            "filter_scale": float(s[6]) if self._filter else 1.0, "strain_rate_bound": float(s[7]),
             "iteration_s": self.last_iteration_s,
         }  # fmt: skip
         return cmd
@@ -273,6 +302,17 @@ class MPPI:
             plant_strain = self.solver.safety_strain(plant_state)
             wp.launch(K.plant_peak, dim=1, inputs=[plant_strain, plant_force], outputs=[self._plant_strain],
                       device=dev)  # fmt: skip
+        if self._filter:
+            _, plant_force = self._plant_solver.compute_diagnostics(plant_state)
+            plant_strain = self._plant_solver.safety_strain(plant_state)
+            wp.launch(K.plant_peak, dim=1, inputs=[plant_strain, plant_force], outputs=[self._plant_peaks],
+                      device=dev)  # fmt: skip
+            wp.launch(
+                K.update_sensitivity, dim=1,
+                inputs=[float(MIN_MEASURED_STEP * cfg.rate_limit), float(cfg.sensitivity_memory), *self._drift0,
+                        self._plant_peaks, plant_state.gripper_positions, self._counter],
+                outputs=[self._sensitivity, self._gripper_prev], device=dev,
+            )  # fmt: skip
         if self._correct_strain:
             self.solver.compute_diagnostics(plant_state)
             plant_strain = self.solver.safety_strain(plant_state)
@@ -313,8 +353,16 @@ class MPPI:
             K.update_nominal, dim=(H, G), inputs=[float(cfg.rate_limit), self._weights, self._eps],
             outputs=[self._nominal], device=dev,
         )  # fmt: skip
+        if self._filter:
+            wp.launch(
+                K.safety_filter, dim=1,
+                inputs=[self._lo, self._hi, float(cfg.filter_rate), float(task.strain_limit), self._force_limit,
+                        int(self._force_weight > 0.0), self._plant_peaks, self._sensitivity,
+                        plant_state.gripper_positions, self._nominal],
+                outputs=[self._filter_scale, self._stats], device=dev,
+            )  # fmt: skip
         wp.launch(
             K.command_and_shift, dim=G,
-            inputs=[self._lo, self._hi, self._fill_last, plant_state.gripper_positions],
+            inputs=[self._lo, self._hi, self._fill_last, plant_state.gripper_positions, self._filter_scale],
             outputs=[self._nominal, self._command, self._last_control, self._counter], device=dev,
         )  # fmt: skip

@@ -9,6 +9,7 @@ import pytest
 import warp as wp
 
 from control import MPPI, MPPIConfig, Plant, Task
+from control import kernels as K
 from control.weights import launch_importance_weights
 from sim import make_scene
 from sim.types import make_control, make_state
@@ -212,6 +213,97 @@ def test_config_refuses_bad_values():
         MPPIConfig(noise_beta=1.0)
     with pytest.raises(ValueError, match="shift_fill"):
         MPPIConfig(shift_fill="wrap")
+
+
+def test_config_safety_filter_values_and_plain():
+    assert MPPIConfig().safety_filter and not MPPIConfig().plain().safety_filter
+    with pytest.raises(ValueError, match="filter_rate"):
+        MPPIConfig(filter_rate=0.0)
+    with pytest.raises(ValueError, match="sensitivity_memory"):
+        MPPIConfig(sensitivity_memory=1.5)
+
+
+def _filter_scale(peaks, sensitivity, step, rate=0.5, strain_limit=0.2, force_limit=8.0, use_force=1) -> float:
+    """The safety filter's scale for a step of ``step`` (m, one gripper at the origin, along x)."""
+    dev = "cpu"
+    nominal = wp.array(np.array([[[step, 0.0, 0.0]]], np.float32), dtype=wp.vec3, device=dev)
+    start = wp.zeros((1, 1), dtype=wp.vec3, device=dev)
+    scale, stats = wp.zeros(1, dtype=float, device=dev), wp.zeros(8, dtype=float, device=dev)
+    big = wp.vec3(1.0, 1.0, 1.0)
+    wp.launch(K.safety_filter, dim=1,
+              inputs=[-big, big, rate, strain_limit, force_limit, use_force,
+                      wp.array(np.asarray(peaks, np.float32), dtype=float, device=dev),
+                      wp.array(np.asarray(sensitivity, np.float32), dtype=float, device=dev), start, nominal],
+              outputs=[scale, stats], device=dev)  # fmt: skip
+    assert stats.numpy()[6] == scale.numpy()[0]
+    return float(scale.numpy()[0])
+
+
+def test_safety_filter_is_a_barrier_on_the_measured_rate():
+    # sensitivity = [s_prev, f_prev, L_s 1/m, L_f N/m, c_s, c_f N]; strain limit 0.2, force limit 8 N, rate 0.5
+    step = 0.002
+    assert _filter_scale([0.10, 1.0], [0, 0, 0.0, 0.0, 0.001, 0.04], step) == 1.0  # nothing measured yet
+    assert _filter_scale([0.10, 1.0], [0, 0, 20.0, 100.0, 0.001, 0.04], step) == 1.0  # 0.04 <= 0.5 * 0.1 - 0.001
+    # near the limit: L a d + c = rate (s_lim - s)
+    a = _filter_scale([0.19, 1.0], [0, 0, 20.0, 100.0, 0.001, 0.04], step)
+    assert a == pytest.approx((0.5 * 0.01 - 0.001) / (20.0 * step), rel=1e-4)
+    assert _filter_scale([0.1985, 1.0], [0, 0, 20.0, 100.0, 0.001, 0.04], step) == 0.0  # even holding is tight
+    assert _filter_scale([0.21, 1.0], [0, 0, 20.0, 100.0, 0.001, 0.04], step) == 0.0  # over the limit: hold
+    # force binds on its own, and not when the task has no force limit
+    a = _filter_scale([0.05, 7.0], [0, 0, 20.0, 400.0, 0.001, 0.04], step)
+    assert a == pytest.approx((0.5 * 1.0 - 0.04) / (400.0 * step), rel=1e-4)
+    assert _filter_scale([0.05, 7.0], [0, 0, 20.0, 400.0, 0.001, 0.04], step, use_force=0) == 1.0
+
+
+def test_update_sensitivity_learns_rate_and_drift():
+    dev = "cpu"
+    sens = wp.array(np.array([0, 0, 0, 0, 0.001, 0.04], np.float32), dtype=float, device=dev)
+    prev = wp.zeros(1, dtype=wp.vec3, device=dev)
+    counter = wp.zeros(1, dtype=int, device=dev)
+
+    def measure(s, f, x, count=1):
+        counter.fill_(count)
+        wp.launch(K.update_sensitivity, dim=1,
+                  inputs=[0.0005, 0.9, 0.001, 0.04, wp.array([s, f], dtype=float, device=dev),
+                          wp.array(np.array([[[x, 0.0, 0.0]]], np.float32), dtype=wp.vec3, device=dev), counter],
+                  outputs=[sens, prev], device=dev)  # fmt: skip
+        return sens.numpy().astype(np.float64)
+
+    np.testing.assert_allclose(measure(0.05, 1.0, 0.0, count=0), [0.05, 1.0, 0, 0, 0.001, 0.04], atol=1e-7)
+    v = measure(0.07, 1.5, 0.002)  # a 2 mm move: +0.02 strain, +0.5 N
+    np.testing.assert_allclose(v[2:4], [10.0, 250.0], rtol=1e-4)
+    np.testing.assert_allclose(v[4:], [0.001, 0.04], rtol=1e-4)  # the rate explains it all
+    v = measure(0.075, 1.5, 0.0021)  # 0.1 mm (under min_step): the rate forgets, the +0.005 is drift
+    np.testing.assert_allclose(v[2], 9.0, rtol=1e-4)
+    np.testing.assert_allclose(v[4], 0.005 - 9.0 * 0.0001, rtol=1e-3)
+    v = measure(0.07, 1.4, 0.0041)  # strain falls: nothing new, both forget
+    np.testing.assert_allclose(v[2:4], [8.1, 202.5], rtol=1e-4)
+    assert v[4] == pytest.approx(0.9 * (0.005 - 0.0009), rel=1e-3) and v[5] == pytest.approx(0.04, rel=1e-4)
+
+
+def test_safety_filter_scales_the_applied_step(scene, plant):
+    """Just under the strain limit with a measured rate bound, the applied step is cut to what the barrier
+    allows; with the filter off (or in the plain variant) the same state gives the planned step."""
+    s_now = plant.diagnostics()[0]
+
+    def step(filtered: bool) -> float:
+        task = _task(scene, plant)
+        task.strain_limit = s_now + 0.004
+        m = MPPI(scene, task, MPPIConfig(rollouts=8, horizon=3, noise_std=0.0, safety_filter=filtered))
+        u = np.zeros((3, 1, 3), np.float32)
+        u[:, 0, 0] = -0.002
+        m._nominal.assign(u)
+        # as if measured: the plant rested here at the last iteration, strain rate bound 10 per m
+        m._sensitivity.assign(np.array([s_now, 0.0, 10.0, 0.0, *m._drift0], np.float32))
+        m._gripper_prev.assign(plant.gripper_positions().astype(np.float32))
+        m._counter.fill_(1)
+        cmd = m.command(plant.state)
+        return float(np.linalg.norm(cmd - plant.gripper_positions()))
+
+    planned, filtered = step(False), step(True)
+    assert planned == pytest.approx(0.002, rel=1e-3)
+    allowed = (0.5 * 0.004 - 0.005 * (s_now + 0.004)) / (10.0 * 0.98)  # memory 0.98 forgets a little first
+    assert filtered == pytest.approx(allowed, rel=1e-3)
 
 
 def test_set_goals_and_task_errors(scene, plant):
