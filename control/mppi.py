@@ -118,8 +118,10 @@ class MPPIConfig:
 
     @classmethod
     def gpu(cls, **kw) -> MPPIConfig:
-        """The paper's budget (M = 300, Np = 10) for a GPU."""
-        return cls(**{"rollouts": 300, "horizon": 10, **kw})
+        """The paper's budget (M = 300, Np = 10) for a GPU, with the noise halved for the longer horizon
+        (AR(1) perturbations add up over the steps; 1.2 mm per step left the H100 runs wandering) and an
+        effective sample size of 0.05 M = 15 samples (measured: bench/results/h100_controller_sweep.md)."""
+        return cls(**{"rollouts": 300, "horizon": 10, "noise_std": 0.0006, "ess_fraction": 0.05, **kw})
 
     @classmethod
     def for_device(cls, device: str, **kw) -> MPPIConfig:
