@@ -19,14 +19,6 @@ def lame_parameters(youngs: float, poisson: float):
 
 
 @wp.func
-def world_lame(w: int, youngs: wp.array(dtype=float), poisson: wp.array(dtype=float)):
-    """(mu, lambda) of world ``w``'s material (``w % P``) before the per-tet ``stiffness_scale``, Pa.
-    Computed once per world by the solvers' loops (an integer modulo and two divisions less per projection);
-    a tet's parameters are these times its scale (Lame parameters are linear in E)."""
-    return lame_parameters(youngs[w % youngs.shape[0]], poisson[w % poisson.shape[0]])
-
-
-@wp.func
 def deformation_gradient(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3, rest_inv: wp.mat33) -> wp.mat33:
     """F = Ds Dm^-1 with Ds = [x1 - x0, x2 - x0, x3 - x0] (columns)."""
     ds = wp.matrix_from_cols(x1 - x0, x2 - x0, x3 - x0)
@@ -42,7 +34,7 @@ def cofactor(f: wp.mat33) -> wp.mat33:
     return wp.matrix_from_cols(wp.cross(c1, c2), wp.cross(c2, c0), wp.cross(c0, c1))
 
 
-POLAR_NEWTON_ITERATIONS = 3  # scaled Newton steps: float32 rounding (2e-7) for stretches in [0.7, 1.4]
+POLAR_NEWTON_ITERATIONS = 4  # scaled Newton steps: float32 rounding (1.4e-7) for stretches in [0.5, 2]
 
 
 @wp.func
@@ -50,9 +42,8 @@ def polar_rotation(f: wp.mat33) -> wp.mat33:
     """Rotation R of the polar decomposition F = R S (S symmetric positive definite), det F > 0.
 
     Higham's scaled Newton iteration X <- (z X + X^-T / z) / 2, z = |det X|^(-1/3), X_0 = F, with
-    X^-T = cof(X) / det(X): quadratic convergence; 3 fixed steps reach float32 rounding (2e-7) for principal
-    stretches in [0.7, 1.4], i.e. strains up to 0.35, beyond the 0.2 safety limit (2.4e-5 at [0.5, 2]; 4
-    steps: 1.4e-7 there) (tests/test_solver.py checks it against a float64 SVD). Its dependent
+    X^-T = cof(X) / det(X): quadratic convergence; 4 fixed steps reach float32 rounding for principal
+    stretches in [0.5, 2] (3 steps: 2e-5) (tests/test_solver.py checks it against a float64 SVD). Its dependent
     chain is a fraction of ``wp.svd3``'s, which matters because one tet projection is the critical path
     of every barrier phase on the GPU.
     Nearly flat or inverted elements (det F <= 0.05) take the SVD with proper U, V (R = U V^T, the
@@ -216,22 +207,19 @@ def solve_tet(
     volume: wp.array(dtype=float),
     stiffness_scale: wp.array(dtype=float),
     inv_mass: wp.array(dtype=float),
-    mu0: float,
-    lam0: float,
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
     inv_h2: float,
     # Data in/out:
     x: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
 ):
-    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once.
-    ``mu0``, ``lam0``: the world's Lame parameters (``world_lame``), Pa."""
+    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once."""
     i0 = tets[t, 0]
     i1 = tets[t, 1]
     i2 = tets[t, 2]
     i3 = tets[t, 3]
-    scale = stiffness_scale[t]
-    mu = mu0 * scale
-    lam = lam0 * scale
+    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
     d0, d1, d2, d3, lnew = corotated_tet_corrections(
         x[w, i0], x[w, i1], x[w, i2], x[w, i3],
         inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3],
@@ -374,8 +362,7 @@ def solve_tetrahedra_gauss_seidel(
 ):
     """One colour of a Gauss-Seidel sweep: tets of a colour share no node, so updates do not race."""
     w, j = wp.tid()
-    mu0, lam0 = world_lame(w, youngs, poisson)
-    solve_tet(w, tet_offset + j, tets, rest_inv, volume, stiffness_scale, inv_mass, mu0, lam0, inv_h2, x, lambdas)
+    solve_tet(w, tet_offset + j, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas)
 
 
 @wp.kernel
@@ -402,9 +389,7 @@ def solve_tetrahedra_jacobi(
     i1 = tets[t, 1]
     i2 = tets[t, 2]
     i3 = tets[t, 3]
-    mu0, lam0 = world_lame(w, youngs, poisson)
-    mu = mu0 * stiffness_scale[t]
-    lam = lam0 * stiffness_scale[t]
+    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
     d0, d1, d2, d3, lnew = corotated_tet_corrections(
         x[w, i0], x[w, i1], x[w, i2], x[w, i3],
         inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3],
@@ -529,7 +514,6 @@ def step_worlds_serial(
     num_nodes = x.shape[1]
     num_tets = tets.shape[0]
     inv_h2 = 1.0 / (h * h)
-    mu0, lam0 = world_lame(w, youngs, poisson)
     for sub in range(substeps):
         for i in range(num_nodes):
             predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
@@ -540,7 +524,7 @@ def step_worlds_serial(
             lambdas[w, t] = wp.vec2()
         for _it in range(iterations):
             for t in range(num_tets):
-                solve_tet(w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, mu0, lam0, inv_h2, x, lambdas)
+                solve_tet(w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas)
             for a in range(nodes_a.shape[0]):
                 solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
             if use_support != 0:
@@ -590,9 +574,7 @@ def tet_strain_and_forces(
     max_strain[w, t] = strain
     # the safety measure skips tets next to point grasps and clamps (mesh-dependent singularities)
     safety_strain[w, t] = wp.where(strain_monitored[t] > 0.0, strain, -1.0)
-    mu0, lam0 = world_lame(w, youngs, poisson)
-    mu = mu0 * stiffness_scale[t]
-    lam = lam0 * stiffness_scale[t]
+    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
     stress = (f - u @ wp.transpose(v)) * (2.0 * mu) + cofactor(f) * (lam * (wp.determinant(f) - 1.0))
     h = stress @ wp.transpose(rinv) * (-volume[t])
     f1 = wp.vec3(h[0, 0], h[1, 0], h[2, 0])

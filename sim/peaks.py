@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.kernels import cofactor, deformation_gradient, world_lame
+from sim.kernels import cofactor, deformation_gradient, lame_parameters
 
 wp.set_module_options({"enable_backward": False})
 
@@ -72,9 +72,7 @@ def weighted_corner_force(
     sigma = wp.vec3()
     v = wp.mat33()
     wp.svd3(f, u, sigma, v)
-    mu0, lam0 = world_lame(w, youngs, poisson)
-    mu = mu0 * stiffness_scale[t]
-    lam = lam0 * stiffness_scale[t]
+    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
     stress = (f - u @ wp.transpose(v)) * (2.0 * mu) + cofactor(f) * (lam * (wp.determinant(f) - 1.0))
     h = stress @ wp.transpose(rinv) * (-volume[t])
     f1 = wp.vec3(h[0, 0], h[1, 0], h[2, 0])

@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.kernels import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet, world_lame
+from sim.kernels import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet
 
 wp.set_module_options({"enable_backward": False})
 
@@ -110,7 +110,6 @@ def fused_control_step(
     num_tet_colours = tet_colour_offsets.shape[0] - 1
     num_attach_colours = attach_colour_offsets.shape[0] - 1
     inv_h2 = 1.0 / (h * h)
-    mu0, lam0 = world_lame(w, youngs, poisson)
     for sub in range(substeps):
         for i in range(lane, num_nodes, nb):
             predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
@@ -124,7 +123,9 @@ def fused_control_step(
         for _it in range(iterations):
             for c in range(num_tet_colours):
                 for t in range(tet_colour_offsets[c] + lane, tet_colour_offsets[c + 1], nb):
-                    solve_tet(w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, mu0, lam0, inv_h2, x, lambdas)
+                    solve_tet(
+                        w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
+                    )
                 block_sync()
             for c in range(num_attach_colours):
                 for a in range(attach_colour_offsets[c] + lane, attach_colour_offsets[c + 1], nb):

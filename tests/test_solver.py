@@ -75,9 +75,8 @@ def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
 
 def test_polar_rotation_matches_svd_rotation():
     """The tet solver's rotation (scaled Newton; SVD for flat or inverted tets) is the rotation of the
-    polar decomposition, checked against a float64 SVD for stretches in [0.5, 2] in any orientation (to
-    float32 rounding in the tissue range [0.7, 1.4]) and for inverted elements (one negative stretch: the
-    closest proper rotation U V^T)."""
+    polar decomposition, checked against a float64 SVD for stretches in [0.5, 2] in any orientation and
+    for inverted elements (one negative stretch: the closest proper rotation U V^T)."""
     rng = np.random.default_rng(0)
     n = 4000
     stretch = rng.uniform(0.5, 2.0, size=(n, 3))
@@ -91,9 +90,5 @@ def test_polar_rotation_matches_svd_rotation():
     r_wp = wp.zeros(n, dtype=wp.mat33, device="cpu")
     wp.launch(_polar_kernel, dim=n, inputs=[f_wp, r_wp], device="cpu")
     err = np.abs(r_wp.numpy() - r_ref).max(axis=(1, 2))
-    assert err[n // 4 :].max() < 1e-4, f"Newton polar off by {err[n // 4 :].max():.1e}"
-    # tissue strains (stretches in [0.7, 1.4]): float32 rounding
-    tissue = np.all((np.abs(stretch) >= 0.7) & (np.abs(stretch) <= 1.4), axis=1)
-    tissue[: n // 4] = False
-    assert tissue.sum() > 100 and err[tissue].max() < 1e-6
+    assert err[n // 4 :].max() < 1e-5, f"Newton polar off by {err[n // 4 :].max():.1e}"
     assert np.quantile(err[: n // 4], 0.99) < 1e-3, "SVD branch (inverted elements) off"
