@@ -40,7 +40,7 @@ class MPPIConfig:
     """MPPI settings. Lengths in m, times in s.
 
     CPU defaults (this class's defaults) are chosen for a responsive interactive run on a 2-core CPU;
-    ``MPPIConfig.gpu()`` gives the paper's M = 300, H = 10.
+    ``MPPIConfig.gpu()`` gives the paper's M = 300, H = 10 (with 0.6 mm noise and ESS 0.05 M for that horizon).
 
     rollouts: M sampled sequences per iteration. horizon: H = Np control steps (Nc = 1).
     dt: control step, s (the plant must use the same). temperature: lambda of eq. (13) when
