@@ -41,13 +41,15 @@ import sim  # noqa: E402, F401  (sets Warp's kernel cache before Warp initialise
 
 # --- work counted per element operation (read off sim/kernels.py and Warp's native/svd.h) ---------
 # svd3 (McAdams et al. 2011: A^T A, 4 Jacobi sweeps x 3 conjugations of ~62 ops, quaternion -> V,
-# B = A V, sort, 3 Givens QR): ~1040 ops. One tet projection (solve_tet): F (54) + svd3 + R (45) +
-# deviatoric gradient and projection (~130) + second F (66) + det and cofactor (41) + hydrostatic
-# projection (~110) + sums (12): ~1500 ops. The rollout's safety peaks (sim/peaks.py, per world and
-# step): per monitored tet F + svd3 + log (~1100 ops); per (gripper, grasped tet) pair F + svd3 + stress
-# + nodal forces (~1300 ops, as one diagnostic of tet_strain_and_forces). Each mul, add, div or sqrt
-# counts 1 (an FMA counts 2).
-FLOP_PER_TET_PROJECTION = 1500
+# B = A V, sort, 3 Givens QR): ~1040 ops. One tet projection (solve_tet): F (54) + polar rotation (det 14
+# + 4 scaled Newton steps of ~83: pow, cofactor 27, det 14, reciprocal, 4 x 9 scale / add) ~346 +
+# |F - R| and (F - R) / C (~37) + deviatoric gradient and projection (~130) + second F (66) + det and
+# cofactor (41) + hydrostatic projection (~110) + sums (12): ~800 ops (~1500 with svd3 + R, before the
+# Newton polar; the bench/results/ tables say which count they used). The rollout's safety peaks
+# (sim/peaks.py, per world and step): per monitored tet F + svd3 + log (~1100 ops); per (gripper,
+# grasped tet) pair F + svd3 + stress + nodal forces (~1300 ops, as one diagnostic of
+# tet_strain_and_forces). Each mul, add, div or sqrt counts 1 (an FMA counts 2).
+FLOP_PER_TET_PROJECTION = 800
 FLOP_PER_TET_STRAIN = 1100
 FLOP_PER_TET_DIAGNOSTIC = 1300
 # bytes touched per projection if nothing were cached: 4 indices, Dm^-1, volume, scale, 4 inverse
