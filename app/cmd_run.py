@@ -47,8 +47,14 @@ def run_cmd(
     except ScenarioError as e:
         raise SystemExit(f"error: {e}") from None
     max_it = int(sc.run.get("max_iterations", 200))
-    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("error {task.fields[err]} mm"), TextColumn("{task.fields[dt]} s/it"), TimeElapsedColumn()]
+    columns = [
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("error {task.fields[err]} mm"),
+        TextColumn("{task.fields[dt]} s/it"),
+        TimeElapsedColumn(),
+    ]
     with Progress(*columns, disable=quiet, transient=False) as bar:
         task = bar.add_task(Path(sc.path).stem or sc.scene, total=max_it, err="-", dt="-")
 

@@ -49,8 +49,9 @@ def settle_cmd(
     res.save(str(out))
     motion_mm = res.final_motion * 1e3
     if res.converged:
-        print(f"converged after {res.steps} steps (last step moved {motion_mm:.2e} mm < {tolerance_mm:g} mm); "
-              f"wrote {out}")
+        print(
+            f"converged after {res.steps} steps (last step moved {motion_mm:.2e} mm < {tolerance_mm:g} mm); wrote {out}"
+        )
         return 0
     print(f"did NOT converge in {res.steps} steps (last step moved {motion_mm:.2e} mm); wrote {out}")
     return 1

@@ -55,7 +55,10 @@ def load_for_app(path: Path, settings, device: str | None) -> AppScenario:
     task_kw = dict(strain_margin=task.strain_margin, weights=task.weights)
     targets = list(zip(np.asarray(task.rest_points), np.asarray(task.goals), strict=True))
     return AppScenario(
-        scene=scene, settings=settings, targets=targets, device=sc.device,
+        scene=scene,
+        settings=settings,
+        targets=targets,
+        device=sc.device,
         plant_factory=functools.partial(backend.make_plant, **plant_kw),
         controller_factory=functools.partial(backend.make_controller, base_config=config, task_kw=task_kw),
     )

@@ -189,9 +189,11 @@ def main() -> None:
     surf.apply_translation(shift)
     surf.export(ASSET_DIR / "liver_surface.obj")
     bed_tets = np.prod(BED_CELLS) * 6
-    print(f"liver: {len(nodes)} nodes, {len(tets)} tets (+ {bed_tets} bed tets); tet volume "
-          f"{signed_volumes(nodes, tets).sum() * 1e6:.0f} cm^3, surface volume {surf.volume * 1e6:.0f} cm^3; "
-          f"surface {len(surf.vertices)} vertices, extent {np.round(np.ptp(surf.vertices, axis=0) * 100, 1)} cm")
+    print(
+        f"liver: {len(nodes)} nodes, {len(tets)} tets (+ {bed_tets} bed tets); tet volume "
+        f"{signed_volumes(nodes, tets).sum() * 1e6:.0f} cm^3, surface volume {surf.volume * 1e6:.0f} cm^3; "
+        f"surface {len(surf.vertices)} vertices, extent {np.round(np.ptp(surf.vertices, axis=0) * 100, 1)} cm"
+    )
 
 
 if __name__ == "__main__":

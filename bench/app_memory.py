@@ -100,8 +100,10 @@ def main() -> None:
     if len(after_1min) >= 2:
         base, end, peak = after_1min[0, 1], after_1min[-1, 1], after_1min[:, 1].max()
         print(f"\nscene {args.scene}, {args.minutes:g} min, {iterations} MPPI iterations in {runs[0]} runs")
-        print(f"RSS at 1 min {base:.1f} MiB, at end {end:.1f} MiB, peak after 1 min {peak:.1f} MiB: "
-              f"growth {100 * (end - base) / base:+.2f} % (end), {100 * (peak - base) / base:+.2f} % (peak)")
+        print(
+            f"RSS at 1 min {base:.1f} MiB, at end {end:.1f} MiB, peak after 1 min {peak:.1f} MiB: "
+            f"growth {100 * (end - base) / base:+.2f} % (end), {100 * (peak - base) / base:+.2f} % (peak)"
+        )
     if args.out is not None:
         np.savetxt(args.out, arr, delimiter=",", header="t_s,rss_mib,iterations,runs", comments="", fmt="%.2f")
 

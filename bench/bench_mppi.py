@@ -203,8 +203,11 @@ def parse_schedule(label: str) -> tuple[str, bool, bool, int | None, int | None]
     rest, _, regs = label.partition("@")
     name, _, bd = rest.partition(":")
     ok = name in SCHEDULES and (not (bd or regs) or name.startswith("fused"))
-    ok = ok and (not bd or (bd.isdigit() and 1 <= int(bd) <= 1024)) and (not regs or (regs.isdigit() and
-                                                                                   16 <= int(regs) <= 255))
+    ok = (
+        ok
+        and (not bd or (bd.isdigit() and 1 <= int(bd) <= 1024))
+        and (not regs or (regs.isdigit() and 16 <= int(regs) <= 255))
+    )
     if not ok:
         raise ValueError(f"schedule {label!r}: allowed {SCHEDULES}; a fused one may add ':B' (1 <= B <= 1024) "
                          f"and '@R' (16 <= R <= 255), e.g. 'fused_shared:96@112'")  # fmt: skip
@@ -474,8 +477,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", nargs="+", default=["mppi", "sim"], choices=["mppi", "sim"])
     p.add_argument("--reps", type=int, default=None)
     p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--merge", nargs="+", type=Path, default=None,
-                   help="merge the bench_mppi.json files of earlier runs into --out and print them; nothing is run")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="merge the bench_mppi.json files of earlier runs into --out and print them; nothing is run",
+    )
     a = p.parse_args(argv)
     if a.merge:
         rows, meta = merge(a.merge)

@@ -177,8 +177,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-time", type=float, default=1.0, help="time each configuration at least this long, s")
     p.add_argument("--min-reps", type=int, default=2, help="and at least this many steps")
     p.add_argument("--max-reps", type=int, default=1000, help="and at most this many steps")
-    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
-                   help="compute the rates from wall time (default) or from process CPU time (a shared CPU)")
+    p.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="compute the rates from wall time (default) or from process CPU time (a shared CPU)",
+    )
     p.add_argument("--no-graph", action="store_true", help="on CUDA, launch directly instead of replaying a graph")
     args = p.parse_args(argv)
     try:

@@ -77,8 +77,10 @@ def main() -> None:
                 print(f"{text} {name} seed {seed}: {'ok' if r.success else 'FAIL'} {r.iterations} it, "
                       f"{row['final_error_mm']:.2f} mm, strain {r.peak_strain:.3f}/{r.strain_limit:.2f}, "
                       f"force {r.peak_gripper_force_n:.2f}/{r.force_limit_n:.0f} N", flush=True)  # fmt: skip
-    print(f"\n| config ({args.device}{', IEEE' if args.ieee else ''}) | scenario | success | "
-          "median it | worst error mm | peak strain / limit |")
+    print(
+        f"\n| config ({args.device}{', IEEE' if args.ieee else ''}) | scenario | success | "
+        "median it | worst error mm | peak strain / limit |"
+    )
     print("|---|---|---|---|---|---|")
     for text in args.config:
         for name in args.scenarios:

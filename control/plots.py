@@ -23,8 +23,11 @@ def plot_run(result, path: str | Path) -> Path:
     a.set_ylabel("error (mm)")
     a.set_yscale("log")
     a.legend(fontsize=8)
-    a.set_title(f"{Path(result.scenario).stem}: {'converged' if result.success else 'not converged'} "
-                f"in {result.iterations} iterations (M = {result.rollouts}, Np = {result.horizon})", fontsize=9)
+    a.set_title(
+        f"{Path(result.scenario).stem}: {'converged' if result.success else 'not converged'} "
+        f"in {result.iterations} iterations (M = {result.rollouts}, Np = {result.horizon})",
+        fontsize=9,
+    )
     d = grip - grip[:1]
     for g in range(d.shape[1]):
         for k, axis in enumerate("xyz"):

@@ -124,11 +124,13 @@ def build_model(
         grasp_node=i32(grasp_node),
         grasp_gripper=i32(grasp_gripper),
         grasp_offset=f32(grasp_offset.reshape(-1, 3), wp.vec3),
-        attach_nodes_a=wp.array(np.ascontiguousarray(attachments.nodes_a[a_order], np.int32).reshape(-1, 4),
-                                dtype=int, device=d),
+        attach_nodes_a=wp.array(
+            np.ascontiguousarray(attachments.nodes_a[a_order], np.int32).reshape(-1, 4), dtype=int, device=d
+        ),
         attach_weights_a=f32(np.asarray(attachments.weights_a)[a_order].reshape(-1, 4), wp.vec4),
-        attach_nodes_b=wp.array(np.ascontiguousarray(attachments.nodes_b[a_order], np.int32).reshape(-1, 4),
-                                dtype=int, device=d),
+        attach_nodes_b=wp.array(
+            np.ascontiguousarray(attachments.nodes_b[a_order], np.int32).reshape(-1, 4), dtype=int, device=d
+        ),
         attach_weights_b=f32(np.asarray(attachments.weights_b)[a_order].reshape(-1, 4), wp.vec4),
         youngs_modulus=f32([youngs_modulus]),
         poisson_ratio=f32([poisson_ratio]),

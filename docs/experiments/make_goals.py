@@ -72,8 +72,10 @@ def main(name: str) -> None:
             s, f = plant.diagnostics()
             peak, force = max(peak, s), max(force, float(np.linalg.norm(f, axis=1).max()))
         off = (plant.points(tet, w) - y0) * 1e3
-        print(f"{name} targets {targets} gripper directions {np.round(d, 3).tolist()} travel {moved * 1e3:.1f} mm "
-              f"(of {travel * 1e3:.0f}):")
+        print(
+            f"{name} targets {targets} gripper directions {np.round(d, 3).tolist()} travel {moved * 1e3:.1f} mm "
+            f"(of {travel * 1e3:.0f}):"
+        )
         for t, o in zip(targets, off, strict=True):
             print(f"    target {t}: goal_offset_mm = {np.round(o, 1).tolist()} (|.| = {np.linalg.norm(o):.1f} mm)")
         print(f"    plant peak strain {peak:.3f}, peak gripper force {force:.2f} N")

@@ -61,7 +61,7 @@ def main() -> None:
                 # the highest surface vertex near (x, y): visible from the camera above
                 near = np.where(np.linalg.norm(V[:, :2] - xy, axis=1) < 0.01)[0]
                 v = int(near[np.argmax(V[near, 2])])
-                (x, y), = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [v])])
+                ((x, y),) = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [v])])
                 page.mouse.click(x, y)
                 try:
                     page.wait_for_function(HAS_NODE, arg=f"/goals/{k}", timeout=20_000)

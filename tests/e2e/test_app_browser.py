@@ -75,7 +75,7 @@ def test_pick_drag_autonomy_error_falls(page, ws_frames, browser, server_url, tm
     v = int(top[np.argmin(np.linalg.norm(V[top, :2] - [0.035, 0.0], axis=1))])
 
     # click the tissue over vertex v: a target appears with its goal marker
-    (x, y), = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [v])])
+    ((x, y),) = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [v])])
     page.mouse.click(x, y)
     page.wait_for_function(HAS_NODE, arg="/goals/0", timeout=20_000)
     page.wait_for_function("() => /error \\(mm\\): [0-9]/.test(document.body.innerText)", timeout=20_000)
@@ -106,8 +106,10 @@ def test_pick_drag_autonomy_error_falls(page, ws_frames, browser, server_url, tm
     n0, t_ws = len(ws_frames), time.time()
     rendered = page.evaluate(COUNT_MESH_UPDATES, 4000)
     ws_rate = (len(ws_frames) - n0) / (time.time() - t_ws)
-    print(f"\nwhile autonomy ran: {ws_rate:.1f} websocket frames/s reached the page; the page drew {rendered:.1f} "
-          f"distinct tissue meshes/s (headless SwiftShader)")
+    print(
+        f"\nwhile autonomy ran: {ws_rate:.1f} websocket frames/s reached the page; the page drew {rendered:.1f} "
+        f"distinct tissue meshes/s (headless SwiftShader)"
+    )
     best, t0 = start_error, time.time()
     while time.time() - t0 < 90 and best > 0.5 * start_error:
         page.wait_for_timeout(1000)
