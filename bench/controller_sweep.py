@@ -13,7 +13,6 @@ worst final error, peak plant strain against its limit); ``--out`` writes every 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -24,21 +23,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import control.runner as runner  # noqa: E402
 from control.scenario import load_scenario  # noqa: E402
-
-
-def run_with(overrides: dict, scenario):
-    """One closed-loop run with MPPIConfig ``overrides`` (SI units, as the dataclass)."""
-    build = runner.build_scenario
-
-    def patched(sc):
-        scene, plant, task, config = build(sc)
-        return scene, plant, task, dataclasses.replace(config, **overrides)
-
-    runner.build_scenario = patched
-    try:
-        return runner.run_scenario(scenario)
-    finally:
-        runner.build_scenario = build
 
 
 def main() -> None:
@@ -68,7 +52,7 @@ def main() -> None:
             for seed in range(args.seeds):
                 sc = load_scenario(name).with_overrides(seed=seed, max_iterations=args.max_iterations,
                                                         device=args.device)  # fmt: skip
-                r = run_with(overrides, sc)
+                r = runner.run_scenario(sc, config_overrides=overrides)
                 row = {"config": text, "scenario": name, "seed": seed, "success": r.success, "iterations": r.iterations,
                        "final_error_mm": max(r.final_error_mm), "peak_strain": r.peak_strain,
                        "strain_limit": r.strain_limit, "peak_force_n": r.peak_gripper_force_n,

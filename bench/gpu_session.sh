@@ -123,32 +123,13 @@ cp "$WORK"/mppi/bench_mppi.json "$WORK"/mppi/bench_mppi.md "$OUT"/ 2>/dev/null
 
 # ---- 3. the experiment on CUDA (accuracy must hold) ---------------------------------------------
 mkdir -p "$WORK/experiment"
-# With EXP_SCHEDULE set (only after the fused-vs-parallel tests passed on this device), every solver
-# that would take the CUDA default schedule takes the fused one instead: same physics and order, one
-# launch per control step (the liver plant: 1 launch instead of ~4700 per step). Said in the log.
+# The solvers take their CUDA default (fused schedule, shared memory, fast math), as in every CUDA run;
+# app.cli would import the web app and viser, which the GPU machine lacks, so the command is called directly.
 EXP_PY='
-import os, sys, tyro
-label = os.environ.get("EXP_SCHEDULE", "")
-if label:
-    import warp as wp
-    import sim.solver as S
-    _init = S.XPBDSolver.__init__
-    def _init_fused(self, model, *args, schedule=None, **kw):
-        _init(self, model, *args, schedule=schedule, **kw)
-        if schedule is None and wp.get_device(model.device).is_cuda and self.method == "gauss_seidel":
-            self.schedule, self.fused_shared = "fused", label.startswith("fused_shared")
-            self.fused_fast_math = label.endswith("_fast")
-    S.XPBDSolver.__init__ = _init_fused
-    print(f"experiment: CUDA solvers use schedule {label} (session override of the default)", flush=True)
+import sys, tyro
 from app.cmd_experiment import experiment_cmd
 sys.exit(tyro.cli(experiment_cmd) or 0)
 '
-EXP_SCHEDULE=""
-if [[ $DEVICE != cpu ]] && grep -qE "[0-9]+ passed" "$OUT/pytest.txt" && ! grep -qE "failed|error" "$OUT/pytest.txt"; then
-  EXP_SCHEDULE=${GPU_SESSION_EXPERIMENT_SCHEDULE-fused_shared}
-fi
-export EXP_SCHEDULE
-echo "experiment schedule override: '${EXP_SCHEDULE:-none (solver default)}'"
 if python3 -c "import app.cmd_experiment" 2>/dev/null; then
   help=$(python3 -c "$EXP_PY" --help 2>&1)
   has() { grep -qE -- "$1([ ,]|\$)" <<<"$help"; }  # tyro writes "--flag TYPE" or "--flag, --no-flag"

@@ -127,15 +127,20 @@ def build_scenario(scenario: Scenario) -> tuple[Scene, Plant, Task, MPPIConfig]:
 ProgressFn = Callable[[int, np.ndarray, float], None]
 
 
-def run_scenario(scenario: Scenario, progress: ProgressFn | None = None) -> RunResult:
+def run_scenario(
+    scenario: Scenario, progress: ProgressFn | None = None, config_overrides: dict | None = None
+) -> RunResult:
     """Run the closed loop of ``scenario``: measure, stop if every target is within tolerance, else one
     MPPI iteration and one plant step; at most ``run.max_iterations`` iterations.
 
     ``progress(iteration, errors (P,) m, seconds of the last iteration)`` is called after each iteration.
+    ``config_overrides``: ``MPPIConfig`` fields (SI units) replaced after the scenario's own settings.
     A goal out of reach ends at max_iterations with a message; a plant blow-up is detected and reported.
     """
     t_setup = time.perf_counter()
     scene, plant, task, config = build_scenario(scenario)
+    if config_overrides:
+        config = dataclasses.replace(config, **config_overrides)
     mppi = MPPI(scene, task, config, device=scenario.device)
     setup_s = time.perf_counter() - t_setup
     max_it = int(scenario.run.get("max_iterations", DEFAULT_MAX_ITERATIONS))

@@ -19,6 +19,15 @@ def lame_parameters(youngs: float, poisson: float):
 
 
 @wp.func
+def tet_lame(
+    w: int, t: int, youngs: wp.array(dtype=float), poisson: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+):  # fmt: skip
+    """(mu, lambda), Pa, of tet ``t`` in world ``w``: the world's material (``w % P``), E times the tet's scale."""
+    return lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
+
+
+@wp.func
 def deformation_gradient(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3, rest_inv: wp.mat33) -> wp.mat33:
     """F = Ds Dm^-1 with Ds = [x1 - x0, x2 - x0, x3 - x0] (columns)."""
     ds = wp.matrix_from_cols(x1 - x0, x2 - x0, x3 - x0)
@@ -62,6 +71,15 @@ def polar_rotation(f: wp.mat33) -> wp.mat33:
         x = (x * z + cofactor(x) * (1.0 / (det * z))) * 0.5
         det = wp.determinant(x)
     return x
+
+
+@wp.func
+def elastic_corner_forces(f: wp.mat33, r: wp.mat33, rest_inv: wp.mat33, volume: float, mu: float, lam: float):
+    """Elastic forces (N) on corners 1..3 of a tet from the first Piola stress of eq. (4),
+    P = 2 mu (F - R) + lambda (det F - 1) cof(F): f_i = -V P Dm^-T e_i; corner 0 gets -(f_1 + f_2 + f_3)."""
+    stress = (f - r) * (2.0 * mu) + cofactor(f) * (lam * (wp.determinant(f) - 1.0))
+    h = stress @ wp.transpose(rest_inv) * (-volume)
+    return wp.vec3(h[0, 0], h[1, 0], h[2, 0]), wp.vec3(h[0, 1], h[1, 1], h[2, 1]), wp.vec3(h[0, 2], h[1, 2], h[2, 2])
 
 
 @wp.func
@@ -219,7 +237,7 @@ def solve_tet(
     i1 = tets[t, 1]
     i2 = tets[t, 2]
     i3 = tets[t, 3]
-    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
+    mu, lam = tet_lame(w, t, youngs, poisson, stiffness_scale)
     d0, d1, d2, d3, lnew = corotated_tet_corrections(
         x[w, i0], x[w, i1], x[w, i2], x[w, i3],
         inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3],
@@ -389,7 +407,7 @@ def solve_tetrahedra_jacobi(
     i1 = tets[t, 1]
     i2 = tets[t, 2]
     i3 = tets[t, 3]
-    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
+    mu, lam = tet_lame(w, t, youngs, poisson, stiffness_scale)
     d0, d1, d2, d3, lnew = corotated_tet_corrections(
         x[w, i0], x[w, i1], x[w, i2], x[w, i3],
         inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3],
@@ -574,12 +592,8 @@ def tet_strain_and_forces(
     max_strain[w, t] = strain
     # the safety measure skips tets next to point grasps and clamps (mesh-dependent singularities)
     safety_strain[w, t] = wp.where(strain_monitored[t] > 0.0, strain, -1.0)
-    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
-    stress = (f - u @ wp.transpose(v)) * (2.0 * mu) + cofactor(f) * (lam * (wp.determinant(f) - 1.0))
-    h = stress @ wp.transpose(rinv) * (-volume[t])
-    f1 = wp.vec3(h[0, 0], h[1, 0], h[2, 0])
-    f2 = wp.vec3(h[0, 1], h[1, 1], h[2, 1])
-    f3 = wp.vec3(h[0, 2], h[1, 2], h[2, 2])
+    mu, lam = tet_lame(w, t, youngs, poisson, stiffness_scale)
+    f1, f2, f3 = elastic_corner_forces(f, u @ wp.transpose(v), rinv, volume[t], mu, lam)
     wp.atomic_add(node_force, w, i0, -(f1 + f2 + f3))
     wp.atomic_add(node_force, w, i1, f1)
     wp.atomic_add(node_force, w, i2, f2)

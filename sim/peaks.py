@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.kernels import cofactor, deformation_gradient, lame_parameters
+from sim.kernels import deformation_gradient, elastic_corner_forces, tet_lame
 
 wp.set_module_options({"enable_backward": False})
 
@@ -64,20 +64,16 @@ def weighted_corner_force(
     # Data in:
     x: wp.array2d(dtype=wp.vec3),
 ) -> wp.vec3:
-    """sum_c corner_weight[c] f_c (N): the elastic nodal forces of tet ``t`` (as ``tet_strain_and_forces``:
-    P = 2 mu (F - R) + lambda (det F - 1) cof(F), f_i = -V P Dm^-T e_i, f_0 = -(f_1 + f_2 + f_3))."""
+    """sum_c corner_weight[c] f_c (N): the elastic nodal forces of tet ``t`` (``kernels.elastic_corner_forces``,
+    as ``tet_strain_and_forces``)."""
     rinv = rest_inv[t]
     f = deformation_gradient(x[w, tets[t, 0]], x[w, tets[t, 1]], x[w, tets[t, 2]], x[w, tets[t, 3]], rinv)
     u = wp.mat33()
     sigma = wp.vec3()
     v = wp.mat33()
     wp.svd3(f, u, sigma, v)
-    mu, lam = lame_parameters(youngs[w % youngs.shape[0]] * stiffness_scale[t], poisson[w % poisson.shape[0]])
-    stress = (f - u @ wp.transpose(v)) * (2.0 * mu) + cofactor(f) * (lam * (wp.determinant(f) - 1.0))
-    h = stress @ wp.transpose(rinv) * (-volume[t])
-    f1 = wp.vec3(h[0, 0], h[1, 0], h[2, 0])
-    f2 = wp.vec3(h[0, 1], h[1, 1], h[2, 1])
-    f3 = wp.vec3(h[0, 2], h[1, 2], h[2, 2])
+    mu, lam = tet_lame(w, t, youngs, poisson, stiffness_scale)
+    f1, f2, f3 = elastic_corner_forces(f, u @ wp.transpose(v), rinv, volume[t], mu, lam)
     return -(f1 + f2 + f3) * corner_weight[0] + f1 * corner_weight[1] + f2 * corner_weight[2] + f3 * corner_weight[3]
 
 

@@ -17,20 +17,13 @@ import dataclasses
 import numpy as np
 import pytest
 import warp as wp
+from aot import compile_for_hopper
 
 from sim.scenes import make_scene
 from sim.solver import XPBDSolver
 from sim.types import make_control, make_state
 
 CUDA = wp.is_cuda_available()
-
-
-@pytest.fixture
-def cpu_blocks():
-    old = wp.config.enable_cpu_blocks
-    wp.config.enable_cpu_blocks = True
-    yield
-    wp.config.enable_cpu_blocks = old
 
 
 def _run(model, schedule: str, device: str, block_dim: int | None = None, shared: bool = False, fast: bool = False,
@@ -76,15 +69,7 @@ def test_fused_schedule_refused_for_jacobi():
 def test_fused_kernel_compiles_for_hopper(tmp_path):
     import sim.solver_gpu as sg
 
-    module = wp.get_module(sg.__name__)
-    old = module.options.get("block_dim")
-    module.options["block_dim"] = 128
-    try:
-        paths = wp.compile_aot_module(sg, arch=90, module_dir=tmp_path, use_ptx=False)
-    except Exception as e:  # no NVRTC in this Warp build
-        pytest.skip(f"cannot compile CUDA here: {e}")
-    finally:
-        module.options["block_dim"] = old
+    paths = compile_for_hopper(sg, 128, tmp_path)
     assert paths and all(p.exists() and p.stat().st_size > 0 for p in paths)
 
 

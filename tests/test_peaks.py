@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 import pytest
 import warp as wp
+from aot import compile_for_hopper
 
 from control import kernels as K
 from sim.peaks import grasp_pairs
@@ -22,14 +23,6 @@ from sim.types import make_control, make_state
 
 CUDA = wp.is_cuda_available()
 WORLDS = 3
-
-
-@pytest.fixture
-def cpu_blocks():
-    old = wp.config.enable_cpu_blocks
-    wp.config.enable_cpu_blocks = True
-    yield
-    wp.config.enable_cpu_blocks = old
 
 
 def _deformed(model, steps: int = 3):
@@ -162,15 +155,7 @@ def test_mppi_rollout_peaks_are_the_diagnostics_peaks():
 def test_world_peaks_kernel_compiles_for_hopper(tmp_path):
     import sim.peaks as sp
 
-    module = wp.get_module(sp.__name__)
-    old = module.options.get("block_dim")
-    module.options["block_dim"] = sp.DEFAULT_CUDA_BLOCK_DIM
-    try:
-        paths = wp.compile_aot_module(sp, arch=90, module_dir=tmp_path, use_ptx=False)
-    except Exception as e:  # no NVRTC in this Warp build
-        pytest.skip(f"cannot compile CUDA here: {e}")
-    finally:
-        module.options["block_dim"] = old
+    paths = compile_for_hopper(sp, sp.DEFAULT_CUDA_BLOCK_DIM, tmp_path)
     assert paths and all(p.exists() and p.stat().st_size > 0 for p in paths)
 
 

@@ -9,14 +9,6 @@ import warp as wp
 from control.weights import importance_weights
 
 
-@pytest.fixture
-def cpu_blocks():
-    old = wp.config.enable_cpu_blocks
-    wp.config.enable_cpu_blocks = True
-    yield
-    wp.config.enable_cpu_blocks = old
-
-
 def _run(costs: np.ndarray, lanes: int, adaptive: int, skip: int) -> tuple[np.ndarray, np.ndarray]:
     cost = wp.array(costs.astype(np.float32), dtype=float, device="cpu")
     w = wp.zeros(len(costs), dtype=float, device="cpu")
