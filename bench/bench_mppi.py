@@ -180,10 +180,24 @@ def _fma_chains(n: int, b: float, c: float, seed: wp.array(dtype=float), out: wp
 
 def phases_per_iteration(model, horizon: int, substeps: int, iterations: int) -> int:
     """Block-wide barrier phases of the fused schedule per MPPI iteration (its critical path)."""
-    c_t = len(model.tet_colour_offsets) - 1
-    c_a = len(model.attach_colour_offsets) - 1
+    colours = len(model.tet_colour_offsets) - 1  # a colour's tets and attachments share one phase
     contact = int(np.isfinite(model.support_height))
-    return horizon * substeps * (3 + iterations * (c_t + c_a + contact))
+    return horizon * substeps * (3 + iterations * (colours + contact))
+
+
+def bench_scene(label: str):
+    """(scene, predictor colouring) of a bench label: a scene name, optionally ``@colouring``
+    (``sim.mesh.COLOURINGS``; default the MPPI predictor's, ``MPPIConfig.colouring``), e.g. ``liver@separate``
+    for the tets' and attachments' colours apart. The colouring is the predictor's (the rollouts are what is
+    timed); the plant state the bench starts from is in the scene's own."""
+    from control.mppi import MPPIConfig
+    from sim.mesh import COLOURINGS
+    from sim.scenes import make_scene
+
+    name, _, colouring = label.partition("@")
+    if colouring and colouring not in COLOURINGS:
+        raise ValueError(f"colouring {colouring!r} in scene label {label!r} is not one of {COLOURINGS}")
+    return make_scene(name), colouring or MPPIConfig.colouring
 
 
 def bench_task(scene, model):
@@ -251,12 +265,12 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
                     graph: bool | None = None) -> tuple[Row, object]:  # fmt: skip
     """One MPPI configuration: build, first call, capture, then ``reps`` timed iterations."""
     from control.mppi import MPPI, MPPIConfig
-    from sim.scenes import make_scene
     from sim.types import make_state
 
-    scene = make_scene(scene_name)
+    scene, colouring = bench_scene(scene_name)
     cfg = MPPIConfig.gpu(rollouts=M, horizon=settings["horizon"], substeps=settings["substeps"],
-                         iterations=settings["iterations"], dt=settings["dt"], use_cuda_graph=graph)  # fmt: skip
+                         iterations=settings["iterations"], dt=settings["dt"], use_cuda_graph=graph,
+                         colouring=colouring)  # fmt: skip
     probe = scene.build(device="cpu")
     mppi = MPPI(scene, bench_task(scene, probe), cfg, device=device)
     configure(mppi.solver, schedule)
@@ -272,11 +286,11 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
 
 def bench_sim_case(scene_name: str, M: int, device: str, schedule: str, reps: int, settings: dict) -> Row:
     """The predictor alone: reset + horizon solver steps + safety peaks, a CUDA graph on CUDA."""
-    from sim.scenes import make_scene
     from sim.solver import XPBDSolver, reset_worlds
     from sim.types import make_control, make_state
 
-    model = make_scene(scene_name).build(device=device)
+    scene, colouring = bench_scene(scene_name)
+    model = dataclasses.replace(scene, colouring=colouring).build(device=device)  # the predictor's model
     solver = XPBDSolver(model, substeps=settings["substeps"], iterations=settings["iterations"])
     configure(solver, schedule)
     plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)
@@ -470,7 +484,12 @@ def describe(rows: list[Row], settings: dict, limits: dict | None = None) -> str
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cpu")
-    p.add_argument("--scenes", nargs="+", default=["patch", "liver"])
+    p.add_argument(
+        "--scenes",
+        nargs="+",
+        default=["patch", "liver"],
+        help="scene names, each optionally @COLOURING (e.g. liver@separate; sim.mesh.COLOURINGS)",
+    )
     p.add_argument("--rollouts", nargs="+", type=int, default=None)
     p.add_argument("--schedules", nargs="+", default=None,
                    help=f"solver schedules {SCHEDULES}; fused ones may end in ':B' (threads per world)")  # fmt: skip

@@ -23,6 +23,7 @@ import warp as wp
 from control import kernels as K
 from control.task import Task
 from control.weights import launch_importance_weights
+from sim.mesh import COLOURINGS
 from sim.scenes import Scene
 from sim.solver import XPBDSolver, reset_worlds
 from sim.types import Control, State, make_state
@@ -33,6 +34,15 @@ SHIFT_FILLS = ("last", "zero")
 # this fraction of the limit)
 MIN_MEASURED_STEP = 0.25
 MIN_DRIFT = 0.005
+
+
+def same_tets(tet: np.ndarray, tets_from: np.ndarray, tets_to: np.ndarray) -> np.ndarray:
+    """(P,) int: the indices in ``tets_to`` (T, 4) of the tets ``tets_from[tet]``, the same mesh in another colour
+    order (each tet's node tuple is kept by the colouring, only the rows move)."""
+    if np.array_equal(tets_from, tets_to):
+        return np.asarray(tet, int)
+    row = {tuple(t): i for i, t in enumerate(np.asarray(tets_to).tolist())}
+    return np.array([row[tuple(t)] for t in np.asarray(tets_from)[np.asarray(tet, int)].tolist()], int)
 
 
 @dataclass
@@ -62,6 +72,9 @@ class MPPIConfig:
     their limits at most geometrically (a discrete-time barrier on the measured rates, see
     ``kernels.safety_filter``); filter_rate: the fraction of the remaining margin one step may use (0, 1];
     sensitivity_memory: per-iteration forgetting of the measured rate bound (``kernels.update_sensitivity``).
+    colouring: the predictor's Gauss-Seidel colouring (``sim.mesh.COLOURINGS``; the plant keeps its scene's):
+    DSATUR colours the liver's tets and attachments in 25 colours, against the plant's 31 + 0 and the 45 of tets
+    and attachments apart, and every colour is one barrier phase of the fused GPU solver.
     use_cuda_graph: capture the iteration (default: on CUDA).
     """
 
@@ -90,6 +103,7 @@ class MPPIConfig:
     safety_filter: bool = True
     filter_rate: float = 0.5
     sensitivity_memory: float = 0.98
+    colouring: str = "dsatur"
     use_cuda_graph: bool | None = None
 
     def __post_init__(self) -> None:
@@ -102,7 +116,7 @@ class MPPIConfig:
             "integral_gain": 0 <= self.integral_gain <= 1, "integral_radius": self.integral_radius > 0,
             "integral_cap": self.integral_cap >= 0, "filter_rate": 0 < self.filter_rate <= 1,
             "sensitivity_memory": 0 <= self.sensitivity_memory <= 1,
-            "shift_fill": self.shift_fill in SHIFT_FILLS,
+            "shift_fill": self.shift_fill in SHIFT_FILLS, "colouring": self.colouring in COLOURINGS,
         }  # fmt: skip
         allowed = {
             "rollouts": ">= 2", "horizon": ">= 1", "dt": "> 0 s", "temperature": "> 0", "ess_fraction": "in (0, 1]",
@@ -110,7 +124,7 @@ class MPPIConfig:
             "iterations": ">= 1", "stiffness_scale": "> 0", "strain_correction": "in [0, 1]",
             "integral_gain": "in [0, 1]", "integral_radius": "> 0 m", "integral_cap": ">= 0 m",
             "filter_rate": "in (0, 1]", "sensitivity_memory": "in [0, 1]",
-            "shift_fill": f"one of {SHIFT_FILLS}",
+            "shift_fill": f"one of {SHIFT_FILLS}", "colouring": f"one of {COLOURINGS}",
         }  # fmt: skip
         for key, ok in checks.items():
             if not ok:
@@ -151,12 +165,14 @@ class MPPI:
         self.scene = scene
         self.task = task
         self.device = device
-        base = scene.build(device=device, gravity=cfg.gravity)
+        base = dataclasses.replace(scene, colouring=cfg.colouring).build(device=device, gravity=cfg.gravity)
         self.model = base.with_material(youngs_modulus=cfg.stiffness_scale * scene.material.youngs_modulus)
         self.solver = XPBDSolver(self.model, substeps=cfg.substeps, iterations=cfg.iterations)
         # the safety filter measures the plant's strain and gripper force with the plant's own material and gravity
-        # (the predictor's E is stiffness_scale x that: its forces on the plant's positions are scaled too)
-        self._plant_model = base if cfg.gravity else scene.build(device=device)
+        # (the predictor's E is stiffness_scale x that: its forces on the plant's positions are scaled too); the
+        # plant's model also gives the tet order of the task's point_tet
+        same = cfg.gravity and cfg.colouring == scene.colouring
+        self._plant_model = base if same else scene.build(device=device)
         self._plant_solver = XPBDSolver(self._plant_model, substeps=1, iterations=1)
         M, H, G = cfg.rollouts, cfg.horizon, self.model.num_grippers
         if G == 0:
@@ -181,7 +197,8 @@ class MPPI:
         self._counter = wp.zeros(1, dtype=int, device=dev)
         self._strain_bias = wp.zeros(1, dtype=float, device=dev)
         self._predicted_strain = wp.zeros(1, dtype=float, device=dev)
-        self._point_tet = wp.array(task.point_tet.astype(np.int32), dtype=int, device=dev)
+        point_tet = same_tets(task.point_tet, self._plant_model.tets_np, self.model.tets_np)
+        self._point_tet = wp.array(point_tet.astype(np.int32), dtype=int, device=dev)
         self._point_weights = wp.array(task.point_weights.astype(np.float32), dtype=wp.vec4, device=dev)
         self._goals = wp.array(task.goals.astype(np.float32), dtype=wp.vec3, device=dev)
         self._goals_eff = wp.array(task.goals.astype(np.float32), dtype=wp.vec3, device=dev)

@@ -39,7 +39,7 @@ class CostWeights:
 class Task:
     """Target points y_p (embedded in tets), goals y*_p, tolerance and safety limits.
 
-    point_tet: (P,) int, tet indices in the model's (colour-sorted) order.
+    point_tet: (P,) int, tet indices in the plant model's (colour-sorted) order (MPPI maps them to its predictor's).
     point_weights: (P, 4) barycentric weights. goals: (P, 3) m. rest_points: (P, 3) m at rest.
     tolerance: m, success when every |y_p - y*_p| < tolerance.
     strain_limit: max principal true strain allowed; strain_margin: penalties start at margin x limit.

@@ -7,8 +7,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from sim.mesh import colour_elements, signed_volumes, validate_tet_mesh
+from sim.mesh import COLOURINGS, colour_constraints, signed_volumes, validate_tet_mesh
 from sim.types import Model
+
+# the plant's colouring: first-fit tets (the order the experiments' goals were made with) with each attachment
+# in the first colour free of its nodes (no phases of their own). The MPPI predictor uses DSATUR (fewest phases,
+# MPPIConfig.colouring): the order changes a truncated solve's peak strain by up to ~15 % (patch, 10 x 10 iterations).
+DEFAULT_COLOURING = "first_fit"
 
 
 @dataclass
@@ -48,6 +53,7 @@ def build_model(
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81),
     support_height: float = -np.inf,
     support_friction: float = 0.0,
+    colouring: str = DEFAULT_COLOURING,
     device: str = "cpu",
 ) -> Model:
     """Assemble a simulation model.
@@ -59,6 +65,9 @@ def build_model(
         tet_stiffness_scale: (T,) factor on E per tet (default 1).
         strain_monitored: (T,) bool, tets the strain safety limit applies to (default all).
         gravity: m/s^2. support_height: z of the support plane (m); -inf for none.
+        colouring: how tets and attachments are coloured for the Gauss-Seidel sweep (``sim.mesh.COLOURINGS``);
+            it fixes the order of the projections, so models of different colourings differ in rounding-level
+            detail of their trajectories, not in physics.
     """
     nodes = np.asarray(nodes, np.float64)
     tets = np.asarray(tets, np.int64)
@@ -72,7 +81,10 @@ def build_model(
     fixed = np.unique(np.asarray(fixed if fixed is not None else [], int))
     scale = np.ones(len(tets)) if tet_stiffness_scale is None else np.asarray(tet_stiffness_scale, float)
 
-    order, tet_offsets = colour_elements(tets)
+    if colouring not in COLOURINGS:
+        raise ValueError(f"colouring {colouring!r} is not one of {COLOURINGS}")
+    attach_nodes = np.concatenate([attachments.nodes_a, attachments.nodes_b], axis=1)
+    order, tet_offsets, a_order, a_offsets = colour_constraints(tets, attach_nodes, colouring)
     tets = tets[order]
     scale = scale[order]
     monitored = np.ones(len(tets), bool) if strain_monitored is None else np.asarray(strain_monitored, bool)[order]
@@ -99,7 +111,6 @@ def build_model(
     inv_mass[fixed] = 0.0
     inv_mass[grasp_node] = 0.0
 
-    a_order, a_offsets = colour_elements(np.concatenate([attachments.nodes_a, attachments.nodes_b], axis=1))
     d = device
 
     def f32(a, dtype=float):

@@ -488,8 +488,9 @@ def update_velocities(
 
 # ---------------------------------------------------------------------------------------------------
 # Serial kernel: one thread per world runs a whole control step. Warp's CPU backend runs a launch on
-# one thread anyway, so this removes the per-colour launch overhead; the order of tet projections is
-# the colour order, so it computes exactly what the parallel colour-by-colour launches compute.
+# one thread anyway, so this removes the per-colour launch overhead; the order of the projections is
+# the colour order (a colour's tets, then its attachments), so it computes exactly what the parallel
+# colour-by-colour launches compute.
 # ---------------------------------------------------------------------------------------------------
 
 
@@ -503,6 +504,7 @@ def step_worlds_serial(
     grasp_gripper: wp.array(dtype=int),
     grasp_offset: wp.array(dtype=wp.vec3),
     tets: wp.array2d(dtype=int),
+    tet_colour_offsets: wp.array(dtype=int),
     rest_inv: wp.array(dtype=wp.mat33),
     volume: wp.array(dtype=float),
     stiffness_scale: wp.array(dtype=float),
@@ -512,6 +514,7 @@ def step_worlds_serial(
     weights_a: wp.array(dtype=wp.vec4),
     nodes_b: wp.array2d(dtype=int),
     weights_b: wp.array(dtype=wp.vec4),
+    attach_colour_offsets: wp.array(dtype=int),
     support_height: float,
     support_friction: float,
     use_support: int,
@@ -541,10 +544,13 @@ def step_worlds_serial(
         for t in range(num_tets):
             lambdas[w, t] = wp.vec2()
         for _it in range(iterations):
-            for t in range(num_tets):
-                solve_tet(w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas)
-            for a in range(nodes_a.shape[0]):
-                solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
+            for c in range(tet_colour_offsets.shape[0] - 1):  # colour by colour: a colour's tets, then its attachments
+                for t in range(tet_colour_offsets[c], tet_colour_offsets[c + 1]):
+                    solve_tet(
+                        w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
+                    )
+                for a in range(attach_colour_offsets[c], attach_colour_offsets[c + 1]):
+                    solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
             if use_support != 0:
                 for i in range(num_nodes):
                     contact_node(w, i, inv_mass, support_height, support_friction, x_prev, x)

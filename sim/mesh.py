@@ -6,6 +6,7 @@ Arrays: nodes (N, 3) float64 in m, tets (T, 4) int with positive orientation
 
 from __future__ import annotations
 
+import heapq
 import itertools
 from dataclasses import dataclass
 
@@ -105,28 +106,112 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     return faces[np.sort(idx[counts == 1])]
 
 
+COLOURINGS = ("dsatur", "first_fit", "separate")
+
+
 def colour_elements(elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy graph colouring: no two elements of one colour share a node.
+    """Greedy (first-fit) graph colouring: no two elements of one colour share a node.
 
     Returns ``order`` (E,) (element indices sorted by colour) and ``offsets`` (C + 1,).
     """
-    if len(elements) == 0:
-        return np.zeros(0, int), np.zeros(1, int)
+    colour = _first_fit([np.asarray(e) for e in elements], range(len(elements)))
+    return _sorted_by_colour(colour, int(colour.max(initial=-1)) + 1)
+
+
+def colour_constraints(
+    tets: np.ndarray, attachment_nodes: np.ndarray, method: str = "dsatur"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Colour tets and attachments together: within one colour no two constraints (tet or attachment) share a
+    node, so a Gauss-Seidel sweep solves a colour's tets and attachments in one parallel phase.
+
+    Args:
+        tets: (T, 4) node indices. attachment_nodes: (A, k) node indices of each attachment (both bodies).
+        method: ``"dsatur"`` (Brelaz's saturation-degree order: fewest colours, the fewest barrier phases per
+            sweep on the GPU; liver 25 colours for tets and attachments), ``"first_fit"`` (tets first-fit in
+            mesh order, then each attachment in the first colour free of its nodes: the tets' colours of
+            ``colour_elements``; liver 31) or ``"separate"`` (tets first-fit, then the attachments in colours
+            of their own after them; liver 31 + 14).
+
+    Returns:
+        ``tet_order`` (T,), ``tet_offsets`` (C + 1,), ``attach_order`` (A,), ``attach_offsets`` (C + 1,):
+        colour c is ``tets[tet_order[tet_offsets[c]:tet_offsets[c + 1]]]`` together with the attachments
+        ``attach_order[attach_offsets[c]:attach_offsets[c + 1]]`` (either range may be empty).
+    """
+    if method not in COLOURINGS:
+        raise ValueError(f"colouring {method!r} is not one of {COLOURINGS}")
+    tets = np.asarray(tets, int).reshape(-1, 4)
+    attachment_nodes = np.asarray(attachment_nodes, int)
+    T = len(tets)
+    elements = [np.unique(e) for e in tets] + [np.unique(e) for e in attachment_nodes]
+    if method == "separate":
+        tet_colour = _first_fit(elements[:T], range(T))
+        att_colour = _first_fit(elements[T:], range(len(elements) - T)) + int(tet_colour.max(initial=-1)) + 1
+        colour = np.concatenate([tet_colour, att_colour])
+    elif method == "first_fit":
+        colour = _first_fit(elements, range(len(elements)))
+    else:
+        colour = _dsatur(elements)
+    C = int(colour.max(initial=-1)) + 1
+    tet_order, tet_offsets = _sorted_by_colour(colour[:T], C)
+    attach_order, attach_offsets = _sorted_by_colour(colour[T:], C)
+    return tet_order, tet_offsets, attach_order, attach_offsets
+
+
+def _sorted_by_colour(colour: np.ndarray, num_colours: int) -> tuple[np.ndarray, np.ndarray]:
+    order = np.argsort(colour, kind="stable")
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(colour, minlength=num_colours))]).astype(int)
+    return order, offsets
+
+
+def _first_fit(elements: list[np.ndarray], order) -> np.ndarray:
+    """Each element in ``order`` gets the smallest colour none of its nodes has yet."""
     node_colours: dict[int, set[int]] = {}
-    colour = np.empty(len(elements), int)
-    for e, nodes in enumerate(elements):
+    colour = np.full(len(elements), -1, int)
+    for e in order:
         used: set[int] = set()
-        for n in nodes:
+        for n in elements[e]:
             used |= node_colours.get(int(n), set())
         c = 0
         while c in used:
             c += 1
         colour[e] = c
-        for n in nodes:
+        for n in elements[e]:
             node_colours.setdefault(int(n), set()).add(c)
-    order = np.argsort(colour, kind="stable")
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(colour))])
-    return order, offsets
+    return colour
+
+
+def _dsatur(elements: list[np.ndarray]) -> np.ndarray:
+    """DSATUR colouring of the conflict graph (elements sharing a node conflict): repeatedly colour the
+    uncoloured element with the most distinct colours among its neighbours (ties: most neighbours, then
+    lowest index) with the smallest colour free there. Deterministic."""
+    E = len(elements)
+    by_node: dict[int, list[int]] = {}
+    for e, nodes in enumerate(elements):
+        for n in nodes:
+            by_node.setdefault(int(n), []).append(e)
+    neighbours = [set() for _ in range(E)]
+    for members in by_node.values():
+        for e in members:
+            neighbours[e].update(members)
+    for e in range(E):
+        neighbours[e].discard(e)
+    colour = np.full(E, -1, int)
+    saturation = [set() for _ in range(E)]
+    heap = [(0, -len(neighbours[e]), e) for e in range(E)]
+    heapq.heapify(heap)
+    while heap:
+        sat, _, e = heapq.heappop(heap)
+        if colour[e] >= 0 or -sat != len(saturation[e]):
+            continue  # coloured already, or a stale entry (its saturation grew since)
+        c = 0
+        while c in saturation[e]:
+            c += 1
+        colour[e] = c
+        for j in neighbours[e]:
+            if colour[j] < 0 and c not in saturation[j]:
+                saturation[j].add(c)
+                heapq.heappush(heap, (-len(saturation[j]), -len(neighbours[j]), j))
+    return colour
 
 
 def barycentric(points: np.ndarray, nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

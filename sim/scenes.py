@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from assets import generate as gen
-from sim.builder import Attachments, Grasp, build_model
+from sim.builder import DEFAULT_COLOURING, Attachments, Grasp, build_model
 from sim.io import load_mesh
 from sim.mesh import TetMesh, barycentric, boundary_faces, surface_nodes
 from sim.types import Model
@@ -57,6 +57,8 @@ class Scene:
     # without bound as the mesh is refined; 20 mm from them it is stable under refinement (liver, 18 / 12 mm
     # grids: 0.445 / 0.448 at the same goal).
     strain_exclusion_radius: float = 0.02
+    # Gauss-Seidel colouring of tets and attachments (sim.mesh.COLOURINGS): the order of the projections
+    colouring: str = DEFAULT_COLOURING
 
     def __post_init__(self) -> None:
         if self.surface_vertices is None:
@@ -107,7 +109,8 @@ class Scene:
             damping=m.damping, fixed=self.fixed, grasps=grasps, attachments=self.attachments,
             tet_stiffness_scale=self.tet_stiffness_scale, strain_monitored=monitored,
             gravity=self.gravity if gravity else (0.0, 0.0, 0.0),
-            support_height=self.support_height, support_friction=self.support_friction, device=device,
+            support_height=self.support_height, support_friction=self.support_friction, colouring=self.colouring,
+            device=device,
         )  # fmt: skip
 
     def strain_monitored_tets(self, held_nodes: np.ndarray) -> np.ndarray:

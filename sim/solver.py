@@ -84,6 +84,10 @@ class XPBDSolver:
         self.fused_fast_math = not on_cpu
         self._scratch: dict[int, _Scratch] = {}
         self._gravity = wp.vec3(*model.gravity)
+        self._tet_offsets = wp.array(np.asarray(model.tet_colour_offsets, np.int32), dtype=int, device=model.device)
+        self._attach_offsets = wp.array(
+            np.asarray(model.attach_colour_offsets, np.int32), dtype=int, device=model.device
+        )
         counts = np.bincount(model.tets_np.ravel(), minlength=model.num_nodes).astype(np.float32)
         self._node_constraint_count = wp.array(counts, dtype=float, device=model.device)
 
@@ -139,9 +143,10 @@ class XPBDSolver:
         wp.launch(
             kernels.step_worlds_serial, dim=W,
             inputs=[m.node_inv_mass, m.damping, self._gravity, m.grasp_node, m.grasp_gripper, m.grasp_offset,
-                    m.tets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
+                    m.tets, self._tet_offsets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
                     m.poisson_ratio, m.attach_nodes_a, m.attach_weights_a, m.attach_nodes_b,
-                    m.attach_weights_b, m.support_height if np.isfinite(m.support_height) else 0.0,
+                    m.attach_weights_b, self._attach_offsets,
+                    m.support_height if np.isfinite(m.support_height) else 0.0,
                     m.support_friction, int(np.isfinite(m.support_height)), h, self.substeps,
                     self.iterations, s.gripper_start, grip_end, x, v, s.x_prev, s.lambdas],
             device=m.device,
@@ -163,8 +168,11 @@ class XPBDSolver:
                 )  # fmt: skip
             s.lambdas.zero_()
             for _ in range(self.iterations):
-                self._sweep_tets(W, x, s, inv_h2)
-                self._sweep_attachments(W, x)
+                if self.method == "gauss_seidel":
+                    self._sweep_colours(W, x, s, inv_h2)
+                else:
+                    self._sweep_tets_jacobi(W, x, s, inv_h2)
+                    self._sweep_attachments(W, x)
                 if np.isfinite(m.support_height):
                     wp.launch(
                         kernels.support_contact, dim=(W, m.num_nodes),
@@ -173,37 +181,47 @@ class XPBDSolver:
                     )  # fmt: skip
             wp.launch(kernels.update_velocities, dim=(W, m.num_nodes), inputs=[1.0 / h, x, s.x_prev, v], device=dev)
 
-    def _sweep_tets(self, W: int, x: wp.array, s: _Scratch, inv_h2: float) -> None:
+    def _sweep_colours(self, W: int, x: wp.array, s: _Scratch, inv_h2: float) -> None:
+        """Gauss-Seidel: colour by colour, the colour's tets, then its attachments (one launch each)."""
         m = self.model
         common = [m.tets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.node_inv_mass,
                   m.youngs_modulus, m.poisson_ratio]  # fmt: skip
-        if self.method == "gauss_seidel":
-            offs = m.tet_colour_offsets
-            for c in range(len(offs) - 1):
-                n = int(offs[c + 1] - offs[c])
+        t_offs, a_offs = m.tet_colour_offsets, m.attach_colour_offsets
+        for c in range(len(t_offs) - 1):
+            n = int(t_offs[c + 1] - t_offs[c])
+            if n:
                 wp.launch(
                     kernels.solve_tetrahedra_gauss_seidel, dim=(W, n),
-                    inputs=[*common, int(offs[c]), inv_h2, x, s.lambdas], device=m.device,
+                    inputs=[*common, int(t_offs[c]), inv_h2, x, s.lambdas], device=m.device,
                 )  # fmt: skip
-        else:
-            wp.launch(
-                kernels.solve_tetrahedra_jacobi, dim=(W, m.num_tets),
-                inputs=[*common, inv_h2, x, s.lambdas, s.delta], device=m.device,
-            )  # fmt: skip
-            wp.launch(
-                kernels.apply_jacobi, dim=(W, m.num_nodes),
-                inputs=[self._node_constraint_count, self.relaxation, s.delta, x], device=m.device,
-            )  # fmt: skip
+            self._launch_attachments(W, x, int(a_offs[c]), int(a_offs[c + 1] - a_offs[c]))
+
+    def _sweep_tets_jacobi(self, W: int, x: wp.array, s: _Scratch, inv_h2: float) -> None:
+        m = self.model
+        common = [m.tets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.node_inv_mass,
+                  m.youngs_modulus, m.poisson_ratio]  # fmt: skip
+        wp.launch(
+            kernels.solve_tetrahedra_jacobi, dim=(W, m.num_tets),
+            inputs=[*common, inv_h2, x, s.lambdas, s.delta], device=m.device,
+        )  # fmt: skip
+        wp.launch(
+            kernels.apply_jacobi, dim=(W, m.num_nodes),
+            inputs=[self._node_constraint_count, self.relaxation, s.delta, x], device=m.device,
+        )  # fmt: skip
 
     def _sweep_attachments(self, W: int, x: wp.array) -> None:
-        m = self.model
-        offs = m.attach_colour_offsets
+        """Jacobi tets: the attachments after them, colour by colour (Gauss-Seidel among themselves)."""
+        offs = self.model.attach_colour_offsets
         for c in range(len(offs) - 1):
-            n = int(offs[c + 1] - offs[c])
+            self._launch_attachments(W, x, int(offs[c]), int(offs[c + 1] - offs[c]))
+
+    def _launch_attachments(self, W: int, x: wp.array, offset: int, n: int) -> None:
+        m = self.model
+        if n:
             wp.launch(
                 kernels.solve_attachments, dim=(W, n),
                 inputs=[m.attach_nodes_a, m.attach_weights_a, m.attach_nodes_b, m.attach_weights_b,
-                        m.node_inv_mass, int(offs[c]), x], device=m.device,
+                        m.node_inv_mass, offset, x], device=m.device,
             )  # fmt: skip
 
     # ------------------------------------------------------------------ outputs

@@ -1,8 +1,8 @@
 """Fused XPBD control step: one launch per control step, one thread block per world.
 
 The ``"parallel"`` schedule of :class:`sim.solver.XPBDSolver` launches one kernel per colour, per
-sweep, per substep: for the liver (31 tet colours, 14 attachment colours) with the predictor's 2
-substeps of 2 iterations that is about 190 launches per control step (about 950 with 10 substeps),
+sweep, per substep: for the liver (25 colours of tets and attachments, sim.mesh.colour_constraints) with
+the predictor's 2 substeps of 2 iterations that is about 110 launches per control step,
 and at a few hundred worlds the GPU spends its time on launch gaps. ``"fused"`` runs the whole
 control step in ONE launch: block ``w`` owns world ``w``; its threads split each colour's elements
 between them (a colour's elements share no node, so they do not race), and a block-wide barrier
@@ -20,7 +20,7 @@ CPU block has one lane and the kernel is the serial kernel.
 
 Launch: ``wp.launch_tiled(step_worlds_fused, dim=[W], block_dim=B)``; ``w, lane = wp.tid()``.
 The per-iteration critical path is the number of barrier phases (substeps x (3 + iterations x
-(tet colours + attachment colours + contact))), each a dependent projection: at a few hundred
+(colours + contact))), each a dependent projection: at a few hundred
 worlds the GPU is latency bound, not throughput bound.
 """
 
@@ -107,8 +107,7 @@ def fused_control_step(
     num_nodes = x.shape[1]
     num_tets = tets.shape[0]
     num_grasp = grasp_node.shape[0]
-    num_tet_colours = tet_colour_offsets.shape[0] - 1
-    num_attach_colours = attach_colour_offsets.shape[0] - 1
+    num_colours = tet_colour_offsets.shape[0] - 1  # attach_colour_offsets has as many colours
     inv_h2 = 1.0 / (h * h)
     for sub in range(substeps):
         for i in range(lane, num_nodes, nb):
@@ -121,15 +120,19 @@ def fused_control_step(
             lambdas[w, t] = wp.vec2()
         block_sync()
         for _it in range(iterations):
-            for c in range(num_tet_colours):
-                for t in range(tet_colour_offsets[c] + lane, tet_colour_offsets[c + 1], nb):
-                    solve_tet(
-                        w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
-                    )
-                block_sync()
-            for c in range(num_attach_colours):
-                for a in range(attach_colour_offsets[c] + lane, attach_colour_offsets[c + 1], nb):
-                    solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
+            for c in range(num_colours):
+                # one phase per colour: its tets and then its attachments, split over the lanes as one list
+                t0 = tet_colour_offsets[c]
+                num_t = tet_colour_offsets[c + 1] - t0
+                a0 = attach_colour_offsets[c] - num_t
+                for j in range(lane, num_t + attach_colour_offsets[c + 1] - attach_colour_offsets[c], nb):
+                    if j < num_t:
+                        t = t0 + j
+                        solve_tet(
+                            w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
+                        )
+                    else:
+                        solve_attachment(w, a0 + j, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
                 block_sync()
             if use_support != 0:
                 for i in range(lane, num_nodes, nb):
@@ -293,8 +296,7 @@ def default_block_dim(model, device: str) -> int:
     ``wp.config.enable_cpu_blocks`` (then 8, enough to exercise the barriers)."""
     if wp.get_device(device).is_cpu:
         return 8 if wp.config.enable_cpu_blocks else 1
-    largest = max(int(np.diff(model.tet_colour_offsets).max(initial=1)),
-                  int(np.diff(model.attach_colour_offsets).max(initial=1)))  # fmt: skip
+    largest = int((np.diff(model.tet_colour_offsets) + np.diff(model.attach_colour_offsets)).max(initial=1))
     return int(min(256, max(32, -(-largest // 32) * 32)))
 
 

@@ -57,8 +57,10 @@ class Model:
     support_friction: float  # Coulomb coefficient of the support contact
 
     # host-side bookkeeping (numpy), used to launch colour by colour and to build views
-    tet_colour_offsets: np.ndarray  # (C + 1,) int: tets[offsets[c]:offsets[c+1]] share no node
-    attach_colour_offsets: np.ndarray  # (C_a + 1,) int
+    # colour c: tets[tet_colour_offsets[c]:tet_colour_offsets[c+1]] and the attachments
+    # attach_colour_offsets[c]:attach_colour_offsets[c+1] share no node (one parallel phase of a sweep)
+    tet_colour_offsets: np.ndarray  # (C + 1,) int
+    attach_colour_offsets: np.ndarray  # (C + 1,) int
     rest_positions_np: np.ndarray  # (N, 3) m
     tets_np: np.ndarray  # (T, 4) int
     tet_strain_monitored_np: np.ndarray  # (T,) bool

@@ -44,23 +44,24 @@ def test_shipped_patch_scenario_converges_under_mismatch():
     assert r.peak_strain <= r.strain_limit
 
 
-@pytest.mark.parametrize("filtered", [True, False])
-def test_safety_filter_keeps_the_plant_under_its_strain_limit(filtered):
+@pytest.mark.parametrize("safe", [True, False])
+def test_safety_filter_keeps_the_plant_under_its_strain_limit(safe):
     """A goal far beyond what the strain limit allows: MPPI pushes for it, and the safety filter stops the plant
-    just under the limit; without the filter (the rollouts' own strain estimate only) the plant overshoots it."""
+    just under the limit; without safety (no filter, no strain penalties) the same run goes far over it, so the
+    goal really lies beyond the limit."""
     scene = make_scene("patch").with_grippers(np.array([[0.05, 0.0, 0.0]]))
     plant = Plant(scene)
     p = np.array([[0.04, 0.0, 0.0]])
     start = Task.from_points(scene, plant.model, p, p).points_from_positions(plant.positions(), plant.model)
     task = Task.from_points(scene, plant.model, p, start + np.array([-0.025, 0.0, 0.0]), strain_limit=0.1)
-    mppi = MPPI(scene, task, MPPIConfig(rollouts=16, horizon=4, seed=1, safety_filter=filtered))
+    mppi = MPPI(scene, task, MPPIConfig(rollouts=16, horizon=4, seed=1, safety=safe))
     peak = 0.0
     for _ in range(25):
         plant.step(mppi.command(plant.state))
         peak = max(peak, plant.diagnostics()[0])
     moved = task.errors(task.rest_points)[0] - task.errors(plant.points(task.point_tet, task.point_weights))[0]
     assert moved > 0.005  # it did push towards the goal
-    if filtered:
+    if safe:
         assert 0.09 < peak <= task.strain_limit
     else:
         assert peak > 1.5 * task.strain_limit

@@ -169,7 +169,8 @@ def test_predictor_rollout_matches_plant_without_mismatch(scene, plant):
     the simulator."""
     H = 3
     cfg = MPPIConfig(rollouts=4, horizon=H, noise_std=0.0, stiffness_scale=1.0, substeps=plant.solver.substeps,
-                     iterations=plant.solver.iterations, dt=plant.dt, integral_gain=0.0)  # fmt: skip
+                     iterations=plant.solver.iterations, dt=plant.dt, integral_gain=0.0,
+                     colouring=scene.colouring)  # fmt: skip
     m = MPPI(scene, _task(scene, plant), cfg)
     u = np.zeros((H, 1, 3), np.float32)
     u[:, 0] = [-0.002, 0.001, 0.0]
@@ -188,6 +189,20 @@ def test_predictor_rollout_matches_plant_without_mismatch(scene, plant):
     moved = np.abs(ref - plant.positions()).max()
     assert moved > 1e-3  # the tissue did move
     np.testing.assert_allclose(predicted, ref, atol=1e-6)
+
+
+def test_predictor_in_another_colour_order_tracks_the_same_material_points(scene, plant):
+    """The predictor's colouring (DSATUR by default) orders its tets differently from the plant's: the task's
+    target tets are mapped to the same node tuples, so the tracking cost sees the same material points."""
+    from control.mppi import same_tets
+
+    task = _task(scene, plant)
+    m = MPPI(scene, task, MPPIConfig(rollouts=2, horizon=1))
+    assert m.config.colouring != scene.colouring
+    assert not np.array_equal(m.model.tets_np, plant.model.tets_np)
+    mapped = m._point_tet.numpy()
+    np.testing.assert_array_equal(m.model.tets_np[mapped], plant.model.tets_np[task.point_tet])
+    np.testing.assert_array_equal(same_tets(task.point_tet, plant.model.tets_np, plant.model.tets_np), task.point_tet)
 
 
 def test_mismatch_changes_the_prediction(scene, plant):
