@@ -188,10 +188,16 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
         f"control step {cfg.get('dt')} s, rate limit {1e3 * cfg.get('rate_limit', 0):.1f} mm/step, noise "
         f"{1e3 * cfg.get('noise_std', 0):.1f} mm/step with AR(1) correlation {cfg.get('noise_beta')}, adaptive "
         f"temperature (ESS = {cfg.get('ess_fraction')} M), nominal sequence in the batch, drift correction "
-        f"(hold-still reference rollout) {cfg.get('drift_correction')}, integral gain {cfg.get('integral_gain')}; "
-        f"predictor XPBD "
+        f"(hold-still reference rollout) {cfg.get('drift_correction')}, integral gain {cfg.get('integral_gain')}, "
+        f"safety filter {cfg.get('safety_filter')}; predictor XPBD "
         f"{cfg.get('substeps')} substeps x {cfg.get('iterations')} iterations with E = "
-        f"{cfg.get('stiffness_scale')} x plant E (model-plant mismatch); plant 10 x 10.",
+        f"{cfg.get('stiffness_scale')} x plant E (model-plant mismatch), {cfg.get('colouring')} colouring, "
+        + (
+            "rest shape = the plant's state every iteration (no gravity)"
+            if cfg.get("rest_at_plant")
+            else "on its original rest shape"
+        )
+        + "; plant 10 x 10.",
         "",
         "## Patch: 4 target points x seeds, mismatch 0.7",
         "",
@@ -221,7 +227,8 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
             "",
             "Plain: i.i.d. noise, fixed temperature lambda = "
             f"{results['patch_plain'][0].config.get('temperature')}, no nominal sample, zero-filled shift, no "
-            "drift correction, no integral action (same cost, budget, predictor and plant).",
+            "drift correction, no integral action, no safety filter, the predictor on its original rest shape (same "
+            "cost, budget, predictor material and plant).",
             "",
             HEADER,
             _row("plain", sp),

@@ -25,7 +25,7 @@ from control.task import Task
 from control.weights import launch_importance_weights
 from sim.mesh import COLOURINGS
 from sim.scenes import Scene
-from sim.solver import XPBDSolver, reset_worlds
+from sim.solver import XPBDSolver, reset_worlds, rest_at_state, with_own_rest_shape
 from sim.types import Control, State, make_state
 
 SHIFT_FILLS = ("last", "zero")
@@ -61,8 +61,9 @@ class MPPIConfig:
     shift_fill: after the shift, the last control is repeated ("last") or zeroed ("zero").
     rate_limit: max gripper displacement per control step, m. substeps / iterations: predictor solver.
     stiffness_scale: predictor E = scale x plant E (model-plant mismatch). safety: evaluate strain and
-    force penalties in the rollouts. gravity: the predictor simulates gravity (off: a lighter model, e.g.
-    for a patch resting on its support). strain_correction: rate r of the online estimate of the predictor's
+    force penalties in the rollouts. gravity: the predictor simulates gravity (off: a lighter model; with
+    ``rest_at_plant`` the rollouts have none, and this sets only the measured gripper force's weight term).
+    strain_correction: rate r of the online estimate of the predictor's
     strain over-estimate (0: off; needs ``zero_sample``), see ``kernels.update_strain_bias``.
     integral_gain / _radius / _cap: integral action on the goals against the steady offset of a
     mismatched model (0: off), see ``kernels.integrate_goal_offset``.
@@ -75,6 +76,10 @@ class MPPIConfig:
     colouring: the predictor's Gauss-Seidel colouring (``sim.mesh.COLOURINGS``; the plant keeps its scene's):
     DSATUR colours the liver's tets and attachments in 25 colours, against the plant's 31 + 0 and the 45 of tets
     and attachments apart, and every colour is one barrier phase of the fused GPU solver.
+    rest_at_plant: every iteration the predictor's rest shape is the plant's current state, and the predictor has
+    no gravity (the plant's state already carries it): the rollouts see only what the controls change. On the
+    original rest shape a softer, truncated predictor sags away from the plant's settled state (liver: 27 mm in
+    the 0.6 s of a CPU horizon), which distorts its response to the grippers; off: the paper's predictor.
     use_cuda_graph: capture the iteration (default: on CUDA).
     """
 
@@ -104,6 +109,7 @@ class MPPIConfig:
     filter_rate: float = 0.5
     sensitivity_memory: float = 0.98
     colouring: str = "dsatur"
+    rest_at_plant: bool = True
     use_cuda_graph: bool | None = None
 
     def __post_init__(self) -> None:
@@ -143,10 +149,10 @@ class MPPIConfig:
 
     def plain(self) -> MPPIConfig:
         """The same budget with eqs. (11)-(14) exactly: i.i.d. noise, fixed lambda, no nominal sample,
-        zero-filled shift, no safety filter."""
+        zero-filled shift, no safety filter, the predictor on its original rest shape."""
         return dataclasses.replace(
             self, adaptive_temperature=False, noise_beta=0.0, zero_sample=False, shift_fill="zero",
-            strain_correction=0.0, integral_gain=0.0, drift_correction=False, safety_filter=False,
+            strain_correction=0.0, integral_gain=0.0, drift_correction=False, safety_filter=False, rest_at_plant=False,
         )  # fmt: skip
 
 
@@ -165,14 +171,21 @@ class MPPI:
         self.scene = scene
         self.task = task
         self.device = device
-        base = dataclasses.replace(scene, colouring=cfg.colouring).build(device=device, gravity=cfg.gravity)
-        self.model = base.with_material(youngs_modulus=cfg.stiffness_scale * scene.material.youngs_modulus)
+        predictor_scene = dataclasses.replace(scene, colouring=cfg.colouring)
+        E = cfg.stiffness_scale * scene.material.youngs_modulus
+        # the predictor's material on the original rest shape: the rollouts' strain and gripper force are measured
+        # on it (and the drift correction's plant strain); the plant's own model gives the safety filter its
+        # strain and force, and the tet order of the task's point_tet
+        self._measure_model = predictor_scene.build(device=device, gravity=cfg.gravity).with_material(youngs_modulus=E)
+        self._measure_solver = XPBDSolver(self._measure_model, substeps=1, iterations=1)
+        if cfg.rest_at_plant:
+            # rest shape = the plant's state, reset every iteration: no gravity (the plant's state carries it)
+            self.model = with_own_rest_shape(predictor_scene.build(device=device, gravity=False).with_material(
+                youngs_modulus=E))  # fmt: skip
+        else:
+            self.model = self._measure_model
         self.solver = XPBDSolver(self.model, substeps=cfg.substeps, iterations=cfg.iterations)
-        # the safety filter measures the plant's strain and gripper force with the plant's own material and gravity
-        # (the predictor's E is stiffness_scale x that: its forces on the plant's positions are scaled too); the
-        # plant's model also gives the tet order of the task's point_tet
-        same = cfg.gravity and cfg.colouring == scene.colouring
-        self._plant_model = base if same else scene.build(device=device)
+        self._plant_model = scene.build(device=device)
         self._plant_solver = XPBDSolver(self._plant_model, substeps=1, iterations=1)
         M, H, G = cfg.rollouts, cfg.horizon, self.model.num_grippers
         if G == 0:
@@ -310,6 +323,8 @@ class MPPI:
         self._peak_strain.fill_(-1.0e30)
         self._peak_force.zero_()
         reset_worlds(plant_state, self.state)
+        if cfg.rest_at_plant:
+            rest_at_state(self.model, self._measure_model, plant_state)
         wp.launch(
             K.integrate_goal_offset, dim=P,
             inputs=[self.model.tets, self._point_tet, self._point_weights, float(cfg.integral_gain),
@@ -317,8 +332,8 @@ class MPPI:
             outputs=[self._goal_offset, self._goals_eff, self._y_plant], device=dev,
         )  # fmt: skip
         if self._hold >= 0 and cfg.safety:
-            _, plant_force = self.solver.compute_diagnostics(plant_state)
-            plant_strain = self.solver.safety_strain(plant_state)
+            _, plant_force = self._measure_solver.compute_diagnostics(plant_state)
+            plant_strain = self._measure_solver.safety_strain(plant_state)
             wp.launch(K.plant_peak, dim=1, inputs=[plant_strain, plant_force], outputs=[self._plant_strain],
                       device=dev)  # fmt: skip
         if self._filter:
@@ -333,8 +348,8 @@ class MPPI:
                 outputs=[self._sensitivity, self._gripper_prev], device=dev,
             )  # fmt: skip
         if self._correct_strain:
-            self.solver.compute_diagnostics(plant_state)
-            plant_strain = self.solver.safety_strain(plant_state)
+            self._measure_solver.compute_diagnostics(plant_state)
+            plant_strain = self._measure_solver.safety_strain(plant_state)
             wp.launch(
                 K.update_strain_bias, dim=1,
                 inputs=[float(cfg.strain_correction), plant_strain, self._predicted_strain, self._counter],
@@ -357,7 +372,7 @@ class MPPI:
             )  # fmt: skip
             if cfg.safety:
                 # one launch: each world's peak monitored strain and largest gripper force (sim/peaks.py)
-                self.solver.world_peaks(self.state, self._step_strain, self._step_force)
+                self._measure_solver.world_peaks(self.state, self._step_strain, self._step_force)
                 wp.launch(
                     K.safety_cost, dim=M,
                     inputs=[self._strain_soft, float(task.strain_limit), float(w.strain), self._force_soft,

@@ -626,6 +626,35 @@ def gripper_reaction(
 
 
 @wp.kernel
+def rest_at_positions(
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv_ref: wp.array(dtype=wp.mat33),
+    volume_ref: wp.array(dtype=float),
+    min_volume_ratio: float,
+    # Data in:
+    x: wp.array2d(dtype=wp.vec3),
+    world: int,
+    # Data out:
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+):
+    """Make world ``world``'s positions the rest shape: per tet Dm^-1 and volume (m^3) of its current shape, or
+    the reference ones where the tet is flattened below ``min_volume_ratio`` of its reference volume (an
+    inverse of a near-flat Dm would make the tet rigid in the wrong shape)."""
+    t = wp.tid()
+    x0 = x[world, tets[t, 0]]
+    dm = wp.matrix_from_cols(x[world, tets[t, 1]] - x0, x[world, tets[t, 2]] - x0, x[world, tets[t, 3]] - x0)
+    v = wp.determinant(dm) / 6.0
+    if v > min_volume_ratio * volume_ref[t]:
+        rest_inv[t] = wp.inverse(dm)
+        volume[t] = v
+    else:
+        rest_inv[t] = rest_inv_ref[t]
+        volume[t] = volume_ref[t]
+
+
+@wp.kernel
 def broadcast_world(
     # Data in:
     src: wp.array2d(dtype=wp.vec3),

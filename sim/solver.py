@@ -8,6 +8,7 @@ constraints, and derives velocities from the position change (XPBD, Macklin et a
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -267,6 +268,25 @@ class XPBDSolver:
             self._peaks = WorldPeaks(self.model, key[1])
             self._peaks_key = key
         self._peaks.launch(state.positions, peak_strain, peak_force)
+
+
+def with_own_rest_shape(model: Model) -> Model:
+    """A copy of ``model`` with its own rest-shape arrays (``tet_rest_inv``, ``tet_volume``), for ``rest_at_state``."""
+    return dataclasses.replace(model, tet_rest_inv=wp.clone(model.tet_rest_inv), tet_volume=wp.clone(model.tet_volume))
+
+
+def rest_at_state(model: Model, reference: Model, state: State, world: int = 0, min_volume_ratio: float = 0.2) -> None:
+    """Make world ``world`` of ``state`` the rest shape of ``model`` (its ``tet_rest_inv`` and ``tet_volume``, which
+    must not be ``reference``'s arrays: see ``with_own_rest_shape``); tets flattened below ``min_volume_ratio`` of
+    ``reference``'s volume keep ``reference``'s rest shape. No host synchronisation (capturable)."""
+    if model.tet_rest_inv.ptr == reference.tet_rest_inv.ptr or model.tet_volume.ptr == reference.tet_volume.ptr:
+        raise ValueError("rest_at_state would overwrite the reference's rest shape: give the model its own arrays")
+    wp.launch(
+        kernels.rest_at_positions, dim=model.num_tets,
+        inputs=[model.tets, reference.tet_rest_inv, reference.tet_volume, float(min_volume_ratio), state.positions,
+                int(world)],
+        outputs=[model.tet_rest_inv, model.tet_volume], device=model.device,
+    )  # fmt: skip
 
 
 def reset_worlds(src: State, dst: State, src_world: int = 0) -> None:

@@ -164,13 +164,13 @@ def test_commands_respect_rate_limit_workspace_and_plane(scene, plant):
 
 
 def test_predictor_rollout_matches_plant_without_mismatch(scene, plant):
-    """With stiffness_scale 1 and the plant's solver settings, world 0 (the nominal sequence) of the
-    predictor ends where the plant ends when driven by the same gripper targets: the predictor really is
+    """With stiffness_scale 1, the plant's solver settings, colouring and rest shape, world 0 (the nominal sequence)
+    of the predictor ends where the plant ends when driven by the same gripper targets: the predictor really is
     the simulator."""
     H = 3
     cfg = MPPIConfig(rollouts=4, horizon=H, noise_std=0.0, stiffness_scale=1.0, substeps=plant.solver.substeps,
                      iterations=plant.solver.iterations, dt=plant.dt, integral_gain=0.0,
-                     colouring=scene.colouring)  # fmt: skip
+                     colouring=scene.colouring, rest_at_plant=False)  # fmt: skip
     m = MPPI(scene, _task(scene, plant), cfg)
     u = np.zeros((H, 1, 3), np.float32)
     u[:, 0] = [-0.002, 0.001, 0.0]
@@ -360,3 +360,46 @@ def test_cuda_graph_replay_matches_eager_on_cuda():
         return np.stack(out)
 
     np.testing.assert_allclose(run(True), run(False), atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------------- rest at plant
+def test_rest_at_state_makes_a_state_stress_free():
+    from sim.solver import XPBDSolver, rest_at_state, with_own_rest_shape
+
+    ref = make_scene("patch").build()
+    model = with_own_rest_shape(ref)
+    state = make_state(model, 1)
+    x = state.positions.numpy()
+    rng = np.random.default_rng(0)
+    state.positions.assign((x + rng.normal(0.0, 2e-4, x.shape)).astype(np.float32))
+    strain_before = XPBDSolver(ref).compute_diagnostics(state)[0].numpy().max()
+    rest_at_state(model, ref, state)
+    strain, force = XPBDSolver(model).compute_diagnostics(state)
+    assert strain_before > 0.01
+    assert np.abs(strain.numpy()).max() < 1e-4  # the perturbed shape is now the rest shape
+    np.testing.assert_array_equal(ref.tet_rest_inv.numpy(), make_scene("patch").build().tet_rest_inv.numpy())
+    with pytest.raises(ValueError, match="own arrays"):
+        rest_at_state(ref, ref, state)
+
+
+@pytest.fixture(scope="module")
+def liver():
+    scene = make_scene("liver")
+    return scene, Plant(scene)
+
+
+@pytest.mark.parametrize("rest_at_plant", [True, False])
+def test_rest_at_plant_keeps_a_held_predictor_at_the_plant_state(liver, rest_at_plant):
+    """Grippers held still, from the settled liver: on the plant's state as its rest shape (no gravity) the softer
+    predictor stays where the plant is; on its original rest shape it sags away (the drift that distorted its
+    response to the grippers). Measured (largest node motion, 2-core CPU): 0.4 mm against 75 mm."""
+    scene, plant = liver
+    p = scene.mesh.nodes[[100]]
+    task = Task.from_points(scene, plant.model, p, p)
+    m = MPPI(scene, task, MPPIConfig(rollouts=2, horizon=6, noise_std=0.0, rest_at_plant=rest_at_plant))
+    m.command(plant.state)
+    drift = np.abs(m.state.positions.numpy() - plant.positions()[None]).max()
+    if rest_at_plant:
+        assert drift < 1e-3
+    else:
+        assert drift > 5e-3

@@ -147,7 +147,7 @@ def test_mppi_rollout_peaks_are_the_diagnostics_peaks():
     plant = make_state(mppi.model, 1)
     for _ in range(2):
         mppi.command(plant)
-    s_ref, f_ref = _old_peaks(mppi.solver, mppi.state)
+    s_ref, f_ref = _old_peaks(mppi._measure_solver, mppi.state)  # measured on the original rest shape
     np.testing.assert_allclose(mppi._step_strain.numpy(), s_ref, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(mppi._step_force.numpy(), f_ref, rtol=1e-5, atol=1e-5 * f_ref.max())
 
