@@ -46,12 +46,13 @@ import sim  # noqa: E402, F401  (sets Warp's kernel cache before Warp initialise
 # |F - R| and (F - R) / C (~37) + deviatoric gradient and projection (~130) + second F (66) + det and
 # cofactor (41) + hydrostatic projection (~110) + sums (12): ~800 ops (~1500 with svd3 + R, before the
 # Newton polar; the bench/results/ tables say which count they used). The rollout's safety peaks
-# (sim/peaks.py, per world and step): per monitored tet F + svd3 + log (~1100 ops); per (gripper,
-# grasped tet) pair F + svd3 + stress + nodal forces (~1300 ops, as one diagnostic of
-# tet_strain_and_forces). Each mul, add, div or sqrt counts 1 (an FMA counts 2).
+# (sim/peaks.py, per world and step): per monitored tet F (54) + F^T F (45) + the closed-form largest
+# eigenvalue (~50, acos, cos, sqrt) + log: ~160 ops (1100 with svd3 in the older tables); per (gripper,
+# grasped tet) pair F + Newton polar + stress + nodal forces (~560 ops; 1300 with svd3).
+# Each mul, add, div or sqrt counts 1 (an FMA counts 2).
 FLOP_PER_TET_PROJECTION = 800
-FLOP_PER_TET_STRAIN = 1100
-FLOP_PER_TET_DIAGNOSTIC = 1300
+FLOP_PER_TET_STRAIN = 160
+FLOP_PER_TET_DIAGNOSTIC = 560
 # bytes touched per projection if nothing were cached: 4 indices, Dm^-1, volume, scale, 4 inverse
 # masses, 4 positions, 2 multipliers, E and nu read (140 B); 4 positions and 2 multipliers written (56 B).
 BYTES_PER_TET_PROJECTION = 196

@@ -74,6 +74,30 @@ def polar_rotation(f: wp.mat33) -> wp.mat33:
 
 
 @wp.func
+def max_log_stretch(f: wp.mat33) -> float:
+    """ln(sigma_max) of F (the maximum principal true strain): half the log of the largest eigenvalue of C = F^T F
+    in closed form (Smith's trigonometric solution of the symmetric 3x3 eigenproblem): a short dependent chain
+    where ``wp.svd3`` iterates. In float64: near a repeated largest eigenvalue acos(r), r -> -1, amplifies the
+    rounding to its square root (float32: up to 5e-5 in strain; tests/test_solver.py checks it against a float64
+    SVD)."""
+    fd = wp.mat33d(f)
+    c = wp.transpose(fd) @ fd
+    q = (c[0, 0] + c[1, 1] + c[2, 2]) / wp.float64(3.0)
+    p1 = c[0, 1] * c[0, 1] + c[0, 2] * c[0, 2] + c[1, 2] * c[1, 2]
+    d0 = c[0, 0] - q
+    d1 = c[1, 1] - q
+    d2 = c[2, 2] - q
+    p2 = d0 * d0 + d1 * d1 + d2 * d2 + wp.float64(2.0) * p1
+    lam = q
+    if p2 > wp.float64(1.0e-30) * q * q:  # else C = q I to rounding
+        p = wp.sqrt(p2 / wp.float64(6.0))
+        b = (c - wp.identity(n=3, dtype=wp.float64) * q) * (wp.float64(1.0) / p)
+        r = wp.clamp(wp.float64(0.5) * wp.determinant(b), wp.float64(-1.0), wp.float64(1.0))
+        lam = q + wp.float64(2.0) * p * wp.cos(wp.acos(r) / wp.float64(3.0))
+    return float(wp.float64(0.5) * wp.log(wp.max(lam, wp.float64(1.0e-12))))
+
+
+@wp.func
 def elastic_corner_forces(f: wp.mat33, r: wp.mat33, rest_inv: wp.mat33, volume: float, mu: float, lam: float):
     """Elastic forces (N) on corners 1..3 of a tet from the first Piola stress of eq. (4),
     P = 2 mu (F - R) + lambda (det F - 1) cof(F): f_i = -V P Dm^-T e_i; corner 0 gets -(f_1 + f_2 + f_3)."""
@@ -590,16 +614,12 @@ def tet_strain_and_forces(
     i3 = tets[t, 3]
     rinv = rest_inv[t]
     f = deformation_gradient(x[w, i0], x[w, i1], x[w, i2], x[w, i3], rinv)
-    u = wp.mat33()
-    sigma = wp.vec3()
-    v = wp.mat33()
-    wp.svd3(f, u, sigma, v)
-    strain = wp.log(wp.max(sigma[0], 1.0e-6))
+    strain = max_log_stretch(f)  # as the rollout's peaks (sim/peaks.py), with the same rotation below
     max_strain[w, t] = strain
     # the safety measure skips tets next to point grasps and clamps (mesh-dependent singularities)
     safety_strain[w, t] = wp.where(strain_monitored[t] > 0.0, strain, -1.0)
     mu, lam = tet_lame(w, t, youngs, poisson, stiffness_scale)
-    f1, f2, f3 = elastic_corner_forces(f, u @ wp.transpose(v), rinv, volume[t], mu, lam)
+    f1, f2, f3 = elastic_corner_forces(f, polar_rotation(f), rinv, volume[t], mu, lam)
     wp.atomic_add(node_force, w, i0, -(f1 + f2 + f3))
     wp.atomic_add(node_force, w, i1, f1)
     wp.atomic_add(node_force, w, i2, f2)

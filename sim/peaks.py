@@ -9,11 +9,12 @@ The MPPI rollout needs, after every control step and for every world ``w``, two 
   (f_k + m_k gravity), f_k the elastic nodal force of the first Piola stress (``gripper_reaction``).
 
 ``XPBDSolver.compute_diagnostics`` + ``world_peaks`` (control/kernels.py) get them in five launches
-with global atomics, one SVD per tet, and a final pass in which one thread reads all T strains of its
+with global atomics, one SVD per tet (for the stress), and a final pass in which one thread reads all T strains of its
 world. Here block ``w`` owns world ``w`` (``wp.launch_tiled``, ``w, lane = wp.tid()``):
 
 1. the lanes split the monitored tets (a compact list: unmonitored tets cost nothing, and the lanes of
-   a warp read consecutive entries) and keep a running max, reduced with ``wp.tile_max``;
+   a warp read consecutive entries) and keep a running max of ``kernels.max_log_stretch`` (closed form,
+   no SVD), reduced with ``wp.tile_max``;
 2. only tets with a grasped corner contribute to F_g, so the host lists once per model the
    (gripper, tet) pairs with a vec4 of corner weights (how often each corner is grasped by g, 0 or 1
    unless a grasp is listed twice); per gripper the lanes split its pairs, each sums its weighted
@@ -30,11 +31,11 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.kernels import deformation_gradient, elastic_corner_forces, tet_lame
+from sim.kernels import deformation_gradient, elastic_corner_forces, max_log_stretch, polar_rotation, tet_lame
 
 wp.set_module_options({"enable_backward": False})
 
-DEFAULT_CUDA_BLOCK_DIM = 128  # liver: 1080 monitored tets -> 9 SVDs per lane; M = 300 blocks fit one wave
+DEFAULT_CUDA_BLOCK_DIM = 128  # liver: 1080 monitored tets -> 9 strains per lane; M = 300 blocks fit one wave
 
 
 @wp.func
@@ -42,11 +43,7 @@ def tet_log_strain(w: int, t: int, tets: wp.array2d(dtype=int), rest_inv: wp.arr
                    x: wp.array2d(dtype=wp.vec3)) -> float:  # fmt: skip
     """ln(sigma_max) of tet ``t`` in world ``w`` (as ``tet_strain_and_forces``)."""
     f = deformation_gradient(x[w, tets[t, 0]], x[w, tets[t, 1]], x[w, tets[t, 2]], x[w, tets[t, 3]], rest_inv[t])
-    u = wp.mat33()
-    sigma = wp.vec3()
-    v = wp.mat33()
-    wp.svd3(f, u, sigma, v)
-    return wp.log(wp.max(sigma[0], 1.0e-6))
+    return max_log_stretch(f)
 
 
 @wp.func
@@ -68,12 +65,8 @@ def weighted_corner_force(
     as ``tet_strain_and_forces``)."""
     rinv = rest_inv[t]
     f = deformation_gradient(x[w, tets[t, 0]], x[w, tets[t, 1]], x[w, tets[t, 2]], x[w, tets[t, 3]], rinv)
-    u = wp.mat33()
-    sigma = wp.vec3()
-    v = wp.mat33()
-    wp.svd3(f, u, sigma, v)
     mu, lam = tet_lame(w, t, youngs, poisson, stiffness_scale)
-    f1, f2, f3 = elastic_corner_forces(f, u @ wp.transpose(v), rinv, volume[t], mu, lam)
+    f1, f2, f3 = elastic_corner_forces(f, polar_rotation(f), rinv, volume[t], mu, lam)
     return -(f1 + f2 + f3) * corner_weight[0] + f1 * corner_weight[1] + f2 * corner_weight[2] + f3 * corner_weight[3]
 
 

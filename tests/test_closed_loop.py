@@ -46,9 +46,9 @@ def test_shipped_patch_scenario_converges_under_mismatch():
 
 @pytest.mark.parametrize("safe", [True, False])
 def test_safety_filter_keeps_the_plant_under_its_strain_limit(safe):
-    """A goal far beyond what the strain limit allows: MPPI pushes for it, and the safety filter stops the plant
-    just under the limit; without safety (no filter, no strain penalties) the same run goes far over it, so the
-    goal really lies beyond the limit."""
+    """A goal far beyond what the strain limit allows: MPPI pushes for it into the band where its strain penalties
+    start (0.8 x the limit) and the plant stays under the limit (rollout penalties and the safety filter); without
+    safety (no filter, no penalties) the same run goes far over it, so the goal really lies beyond the limit."""
     scene = make_scene("patch").with_grippers(np.array([[0.05, 0.0, 0.0]]))
     plant = Plant(scene)
     p = np.array([[0.04, 0.0, 0.0]])
@@ -56,13 +56,13 @@ def test_safety_filter_keeps_the_plant_under_its_strain_limit(safe):
     task = Task.from_points(scene, plant.model, p, start + np.array([-0.025, 0.0, 0.0]), strain_limit=0.1)
     mppi = MPPI(scene, task, MPPIConfig(rollouts=16, horizon=4, seed=1, safety=safe))
     peak = 0.0
-    for _ in range(25):
+    for _ in range(40):
         plant.step(mppi.command(plant.state))
         peak = max(peak, plant.diagnostics()[0])
     moved = task.errors(task.rest_points)[0] - task.errors(plant.points(task.point_tet, task.point_weights))[0]
     assert moved > 0.005  # it did push towards the goal
     if safe:
-        assert 0.09 < peak <= task.strain_limit
+        assert 0.75 * task.strain_limit < peak <= task.strain_limit
     else:
         assert peak > 1.5 * task.strain_limit
 

@@ -68,6 +68,37 @@ def _polar_kernel(f: wp.array(dtype=wp.mat33), r: wp.array(dtype=wp.mat33)):
     r[i] = kernels.polar_rotation(f[i])
 
 
+@wp.kernel
+def _stretch_kernel(f: wp.array(dtype=wp.mat33), s: wp.array(dtype=float)):
+    i = wp.tid()
+    s[i] = kernels.max_log_stretch(f[i])
+
+
+def test_max_log_stretch_matches_the_largest_singular_value():
+    """The closed-form strain ln(sigma_max) of the safety limit, against a float64 SVD: stretches in [0.5, 2],
+    inverted elements, near-isotropic F, pure rotations and two equal largest stretches (its ill-conditioned case,
+    acos near -1, hence computed in float64: 5e-5 off in float32) to the float32 rounding of F."""
+    rng = np.random.default_rng(1)
+    n = 4000
+    stretch = rng.uniform(0.5, 2.0, size=(n, 3))
+    stretch[: n // 8, 2] *= -1.0  # inverted
+    stretch[n // 8 : n // 4] = 1.0 + rng.normal(0.0, 1e-4, size=(n // 8, 3))  # nearly isotropic
+    stretch[n // 4 : n // 4 + 50] = 1.0  # rotations
+    stretch[n // 4 + 50 : n // 4 + 100, :2] = 1.3  # two equal largest stretches
+    f = _random_rotations(rng, n) @ (stretch[:, :, None] * _random_rotations(rng, n))
+    ref = np.log(np.linalg.svd(f, compute_uv=False)[:, 0])
+    s_wp = wp.zeros(n, dtype=float, device="cpu")
+    wp.launch(_stretch_kernel, dim=n, inputs=[wp.array(f.astype(np.float32), dtype=wp.mat33, device="cpu"), s_wp],
+              device="cpu")  # fmt: skip
+    err = np.abs(s_wp.numpy() - ref)
+    double = np.zeros(n, bool)
+    double[n // 4 + 50 : n // 4 + 100] = True
+    assert err[~double].max() < 2e-6, (
+        f"off by {err[~double].max():.1e} at stretch {stretch[~double][np.argmax(err[~double])]}"
+    )
+    assert err[double].max() < 1e-4
+
+
 def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
     q, _ = np.linalg.qr(rng.normal(size=(n, 3, 3)))
     return q * np.sign(np.linalg.det(q))[:, None, None]  # proper rotations
