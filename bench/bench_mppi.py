@@ -366,8 +366,10 @@ def _failed(scene, mode, device, schedule, M, settings, err: BaseException) -> R
 
 # ---------------------------------------------------------------------------------------------------
 def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, modes=("mppi", "sim"),
-        reps=None, out: Path | None = None, quiet=False) -> list[Row]:  # fmt: skip
-    """Benchmark every (scene, mode, schedule, M); failures become rows with ``error`` set, not crashes."""
+        reps=None, out: Path | None = None, quiet=False,
+        predictor: tuple[int, int] | None = None) -> list[Row]:  # fmt: skip
+    """Benchmark every (scene, mode, schedule, M); failures become rows with ``error`` set, not crashes.
+    ``predictor``: (substeps, iterations) instead of the accuracy runs' (``MPPIConfig.gpu()``)."""
     is_cuda = wp.get_device(device).is_cuda
     rollouts = tuple(rollouts or (DEFAULT_ROLLOUTS_CUDA if is_cuda else DEFAULT_ROLLOUTS_CPU))
     schedules = tuple(schedules or (("parallel", "fused", "fused_shared") if is_cuda else ("serial",)))
@@ -375,6 +377,9 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
         parse_schedule(label)  # refuse a bad label before any work
     reps = int(reps or (30 if is_cuda else 3))
     settings = accuracy_settings()
+    if predictor:
+        note = f"with the predictor {predictor[0]} x {predictor[1]} (--predictor)"
+        settings.update(substeps=int(predictor[0]), iterations=int(predictor[1]), source=f"{settings['source']} {note}")
     have_mppi = True
     try:
         import control.mppi  # noqa: F401
@@ -496,6 +501,9 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"solver schedules {SCHEDULES}; fused ones may end in ':B' (threads per world)")  # fmt: skip
     p.add_argument("--modes", nargs="+", default=["mppi", "sim"], choices=["mppi", "sim"])
     p.add_argument("--reps", type=int, default=None)
+    p.add_argument(
+        "--predictor", default=None, help="SUBSTEPSxITERATIONS of the predictor (default MPPIConfig.gpu()'s)"
+    )
     p.add_argument("--out", type=Path, default=None)
     p.add_argument(
         "--merge",
@@ -518,9 +526,19 @@ def main(argv: list[str] | None = None) -> int:
             parse_schedule(label)
         except ValueError as e:
             p.error(str(e))
-    rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out)
+    predictor = None
+    if a.predictor:
+        try:
+            predictor = tuple(int(v) for v in a.predictor.lower().split("x"))
+            assert len(predictor) == 2 and min(predictor) >= 1
+        except (ValueError, AssertionError):
+            p.error(f"--predictor must be SUBSTEPSxITERATIONS, e.g. 1x2, got {a.predictor!r}")
+    rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out, predictor=predictor)
     print()
-    print(describe(rows, accuracy_settings()))
+    settings = accuracy_settings()
+    if predictor:
+        settings.update(substeps=predictor[0], iterations=predictor[1])
+    print(describe(rows, settings))
     print(table(rows))
     return 1 if any(r.error for r in rows) else 0
 
