@@ -19,9 +19,10 @@ fit as well, the XPBD multipliers sit in the block's shared memory for the step
 CPU block has one lane and the kernel is the serial kernel.
 
 Launch: ``wp.launch_tiled(step_worlds_fused, dim=[W], block_dim=B)``; ``w, lane = wp.tid()``.
-The per-iteration critical path is the number of barrier phases (substeps x (3 + iterations x
-(colours + contact))), each a dependent projection: at a few hundred
-worlds the GPU is latency bound, not throughput bound.
+The per-iteration critical path is the chain of barrier phases (substeps x (3 + iterations x
+(colours + contact))), each about one dependent tet projection per lane: the projections, not the
+barriers, set its length (H100: 1900 -> 1100 phases took the liver at M = 2 only from 3.30 to 3.00 ms;
+bench/gpu_notes.md).
 """
 
 from __future__ import annotations
