@@ -191,14 +191,20 @@ def bench_scene(label: str):
     (``sim.mesh.COLOURINGS``; default the MPPI predictor's, ``MPPIConfig.colouring``), e.g. ``liver@separate``
     for the tets' and attachments' colours apart. The colouring is the predictor's (the rollouts are what is
     timed); the plant state the bench starts from is in the scene's own."""
-    from control.mppi import MPPIConfig
     from sim.mesh import COLOURINGS
     from sim.scenes import make_scene
 
     name, _, colouring = label.partition("@")
     if colouring and colouring not in COLOURINGS:
         raise ValueError(f"colouring {colouring!r} in scene label {label!r} is not one of {COLOURINGS}")
-    return make_scene(name), colouring or MPPIConfig.colouring
+    if not colouring:
+        try:
+            from control.mppi import MPPIConfig
+
+            colouring = MPPIConfig.colouring
+        except ImportError:  # the sim mode runs without control/ (the scene's own colouring then)
+            colouring = make_scene(name).colouring
+    return make_scene(name), colouring
 
 
 def bench_task(scene, model):

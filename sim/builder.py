@@ -7,12 +7,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from sim.mesh import COLOURINGS, colour_constraints, signed_volumes, validate_tet_mesh
+from sim.mesh import colour_constraints, signed_volumes, validate_tet_mesh
 from sim.types import Model
 
 # the plant's colouring: first-fit tets (the order the experiments' goals were made with) with each attachment
 # in the first colour free of its nodes (no phases of their own). The MPPI predictor uses DSATUR (fewest phases,
-# MPPIConfig.colouring): the order changes a truncated solve's peak strain by up to ~15 % (patch, 10 x 10 iterations).
+# MPPIConfig.colouring): the order changes a truncated solve's peak strain by up to ~17 % (patch, 10 x 10 iterations).
 DEFAULT_COLOURING = "first_fit"
 
 
@@ -81,8 +81,6 @@ def build_model(
     fixed = np.unique(np.asarray(fixed if fixed is not None else [], int))
     scale = np.ones(len(tets)) if tet_stiffness_scale is None else np.asarray(tet_stiffness_scale, float)
 
-    if colouring not in COLOURINGS:
-        raise ValueError(f"colouring {colouring!r} is not one of {COLOURINGS}")
     attach_nodes = np.concatenate([attachments.nodes_a, attachments.nodes_b], axis=1)
     order, tet_offsets, a_order, a_offsets = colour_constraints(tets, attach_nodes, colouring)
     tets = tets[order]

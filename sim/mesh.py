@@ -114,7 +114,7 @@ def colour_elements(elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Returns ``order`` (E,) (element indices sorted by colour) and ``offsets`` (C + 1,).
     """
-    colour = _first_fit([np.asarray(e) for e in elements], range(len(elements)))
+    colour = _first_fit([np.asarray(e) for e in elements])
     return _sorted_by_colour(colour, int(colour.max(initial=-1)) + 1)
 
 
@@ -144,11 +144,11 @@ def colour_constraints(
     T = len(tets)
     elements = [np.unique(e) for e in tets] + [np.unique(e) for e in attachment_nodes]
     if method == "separate":
-        tet_colour = _first_fit(elements[:T], range(T))
-        att_colour = _first_fit(elements[T:], range(len(elements) - T)) + int(tet_colour.max(initial=-1)) + 1
+        tet_colour = _first_fit(elements[:T])
+        att_colour = _first_fit(elements[T:]) + int(tet_colour.max(initial=-1)) + 1
         colour = np.concatenate([tet_colour, att_colour])
     elif method == "first_fit":
-        colour = _first_fit(elements, range(len(elements)))
+        colour = _first_fit(elements)
     else:
         colour = _dsatur(elements)
     C = int(colour.max(initial=-1)) + 1
@@ -163,11 +163,11 @@ def _sorted_by_colour(colour: np.ndarray, num_colours: int) -> tuple[np.ndarray,
     return order, offsets
 
 
-def _first_fit(elements: list[np.ndarray], order) -> np.ndarray:
-    """Each element in ``order`` gets the smallest colour none of its nodes has yet."""
+def _first_fit(elements: list[np.ndarray]) -> np.ndarray:
+    """Each element in turn gets the smallest colour none of its nodes has yet."""
     node_colours: dict[int, set[int]] = {}
     colour = np.full(len(elements), -1, int)
-    for e in order:
+    for e in range(len(elements)):
         used: set[int] = set()
         for n in elements[e]:
             used |= node_colours.get(int(n), set())

@@ -9,7 +9,7 @@ The MPPI rollout needs, after every control step and for every world ``w``, two 
   (f_k + m_k gravity), f_k the elastic nodal force of the first Piola stress (``gripper_reaction``).
 
 ``XPBDSolver.compute_diagnostics`` + ``world_peaks`` (control/kernels.py) get them in five launches
-with global atomics, one SVD per tet (for the stress), and a final pass in which one thread reads all T strains of its
+with global atomics, a stress per tet, and a final pass in which one thread reads all T strains of its
 world. Here block ``w`` owns world ``w`` (``wp.launch_tiled``, ``w, lane = wp.tid()``):
 
 1. the lanes split the monitored tets (a compact list: unmonitored tets cost nothing, and the lanes of

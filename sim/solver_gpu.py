@@ -302,7 +302,7 @@ def default_block_dim(model, device: str) -> int:
 
 
 class FusedStepper:
-    """Device-side colour offsets and launch settings for one model (built once per solver)."""
+    """Launch settings for one model (built once per solver; the colour offsets are the solver's)."""
 
     def __init__(
         self,
@@ -319,10 +319,6 @@ class FusedStepper:
             raise ValueError(f"fused_shared needs num_nodes <= {SHARED_NODE_CAPACITY}, the model has {model.num_nodes}")
         self.shared = bool(shared) and fits
         self.kernel = fused_kernel(self.shared, fast_math, max_registers)
-        self.tet_offsets = wp.array(np.asarray(model.tet_colour_offsets, np.int32), dtype=int, device=model.device)
-        self.attach_offsets = wp.array(
-            np.asarray(model.attach_colour_offsets, np.int32), dtype=int, device=model.device
-        )
 
     def launch(self, solver, num_worlds: int, h: float, s, grip_end, x, v) -> None:
         """Advance all worlds by ``solver.substeps`` substeps of length ``h`` (s); one launch."""
@@ -331,9 +327,9 @@ class FusedStepper:
         wp.launch_tiled(
             self.kernel, dim=[num_worlds], block_dim=self.block_dim,
             inputs=[m.node_inv_mass, m.damping, solver._gravity, m.grasp_node, m.grasp_gripper, m.grasp_offset,
-                    m.tets, self.tet_offsets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
+                    m.tets, solver._tet_offsets, m.tet_rest_inv, m.tet_volume, m.tet_stiffness_scale, m.youngs_modulus,
                     m.poisson_ratio, m.attach_nodes_a, m.attach_weights_a, m.attach_nodes_b, m.attach_weights_b,
-                    self.attach_offsets, m.support_height if use_support else 0.0, m.support_friction, use_support,
+                    solver._attach_offsets, m.support_height if use_support else 0.0, m.support_friction, use_support,
                     h, solver.substeps, solver.iterations, s.gripper_start, grip_end, x, v, s.x_prev, s.lambdas],
             device=m.device,
         )  # fmt: skip
