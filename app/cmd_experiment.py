@@ -16,6 +16,7 @@ def experiment_cmd(
     liver: bool = True,
     liver_plain: bool = True,
     triangulation: bool = True,
+    config: str = "",
 ) -> int:
     """Run the patch targets x REPEATS seeds (improved and plain MPPI), a rollout sweep, the 4 liver
     configurations and the triangulation; write OUT_DIR/README.md (tables beside the paper's numbers,
@@ -32,14 +33,29 @@ def experiment_cmd(
         liver: run the liver configurations (--no-liver skips them).
         liver_plain: also run the liver configurations with plain MPPI (60 iterations at most).
         triangulation: run the triangulation (--no-triangulation skips it).
+        config: a JSON object of MPPIConfig fields (SI units) applied to every run after the device's defaults,
+            e.g. '{"substeps": 1}' for a predictor of 1 substep.
     """
+    import dataclasses
+    import json
+
     from control.experiment import Protocol, run_experiment
+    from control.mppi import MPPIConfig
+
+    try:
+        overrides = json.loads(config) if config else {}
+        if not isinstance(overrides, dict):
+            raise ValueError("not a JSON object")
+        dataclasses.replace(MPPIConfig(), **overrides)  # names the bad field or value before anything runs
+    except (ValueError, TypeError) as e:
+        fields = sorted(f.name for f in dataclasses.fields(MPPIConfig))
+        raise SystemExit(f"error: --config {config!r}: {e}; allowed fields: {', '.join(fields)}") from None
 
     if repeats < 1 or plain_repeats < 0 or sweep_repeats < 0 or any(m < 2 for m in rollout_sweep):
         raise SystemExit("error: --repeats must be >= 1, --plain-repeats / --sweep-repeats >= 0, --rollout-sweep >= 2")
     p = Protocol(repeats=repeats, device=device, max_iterations=max_iterations, plain_repeats=plain_repeats,
                  rollout_sweep=list(rollout_sweep) if sweep_repeats else [], sweep_repeats=sweep_repeats,
-                 liver=liver, liver_plain=liver_plain, triangulation=triangulation)  # fmt: skip
+                 liver=liver, liver_plain=liver_plain, triangulation=triangulation, config=overrides)  # fmt: skip
     report = run_experiment(p, Path(out_dir), log=lambda s: print(s, flush=True))
     print(f"wrote {report}")
     return 0

@@ -43,7 +43,7 @@ def cofactor(f: wp.mat33) -> wp.mat33:
     return wp.matrix_from_cols(wp.cross(c1, c2), wp.cross(c2, c0), wp.cross(c0, c1))
 
 
-POLAR_NEWTON_ITERATIONS = 4  # scaled Newton steps: float32 rounding (1.4e-7) for stretches in [0.5, 2]
+POLAR_NEWTON_ITERATIONS = 3  # scaled Newton steps: float32 rounding for stretches in [0.67, 1.5], 2e-5 in [0.5, 2]
 
 
 @wp.func
@@ -51,10 +51,11 @@ def polar_rotation(f: wp.mat33) -> wp.mat33:
     """Rotation R of the polar decomposition F = R S (S symmetric positive definite), det F > 0.
 
     Higham's scaled Newton iteration X <- (z X + X^-T / z) / 2, z = |det X|^(-1/3), X_0 = F, with
-    X^-T = cof(X) / det(X): quadratic convergence; 4 fixed steps reach float32 rounding for principal
-    stretches in [0.5, 2] (3 steps: 2e-5) (tests/test_solver.py checks it against a float64 SVD). Its dependent
-    chain is a fraction of ``wp.svd3``'s, which matters because one tet projection is the critical path
-    of every barrier phase on the GPU.
+    X^-T = cof(X) / det(X): quadratic convergence; 3 fixed steps reach float32 rounding for principal
+    stretches in [0.67, 1.5] (true strain +-0.4, twice the tissue's strain limit) and 2e-5 in [0.5, 2]
+    (tests/test_solver.py checks both against a float64 SVD; a 4th step would cost 5 % of a projection's
+    instructions for nothing in that range). Its dependent chain is a fraction of ``wp.svd3``'s, which matters
+    because one tet projection is the critical path of every barrier phase on the GPU.
     Nearly flat or inverted elements (det F <= 0.05) take the SVD with proper U, V (R = U V^T, the
     closest rotation), which an iteration on F cannot give.
     """

@@ -106,11 +106,13 @@ def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
 
 def test_polar_rotation_matches_svd_rotation():
     """The tet solver's rotation (scaled Newton; SVD for flat or inverted tets) is the rotation of the
-    polar decomposition, checked against a float64 SVD for stretches in [0.5, 2] in any orientation and
-    for inverted elements (one negative stretch: the closest proper rotation U V^T)."""
+    polar decomposition, checked against a float64 SVD in any orientation: to float32 rounding for stretches
+    in [0.67, 1.5] (twice the tissue's strain limit), within 5e-5 for stretches in [0.5, 2], and for inverted
+    elements (one negative stretch: the closest proper rotation U V^T)."""
     rng = np.random.default_rng(0)
     n = 4000
     stretch = rng.uniform(0.5, 2.0, size=(n, 3))
+    stretch[n // 2 :] = rng.uniform(0.67, 1.5, size=(n - n // 2, 3))
     stretch[: n // 4, 2] *= -1.0  # inverted elements
     f = _random_rotations(rng, n) @ (stretch[:, :, None] * _random_rotations(rng, n))
     u, _, vt = np.linalg.svd(f)
@@ -121,5 +123,6 @@ def test_polar_rotation_matches_svd_rotation():
     r_wp = wp.zeros(n, dtype=wp.mat33, device="cpu")
     wp.launch(_polar_kernel, dim=n, inputs=[f_wp, r_wp], device="cpu")
     err = np.abs(r_wp.numpy() - r_ref).max(axis=(1, 2))
-    assert err[n // 4 :].max() < 1e-5, f"Newton polar off by {err[n // 4 :].max():.1e}"
+    assert err[n // 4 : n // 2].max() < 5e-5, f"Newton polar off by {err[n // 4 : n // 2].max():.1e} in [0.5, 2]"
+    assert err[n // 2 :].max() < 2e-6, f"Newton polar off by {err[n // 2 :].max():.1e} in [0.67, 1.5]"
     assert np.quantile(err[: n // 4], 0.99) < 1e-3, "SVD branch (inverted elements) off"
