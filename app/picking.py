@@ -40,7 +40,8 @@ def ray_triangle_hits(
     q = np.cross(s, e1)
     v = (q @ d) * inv
     t = np.einsum("ij,ij->i", e2, q) * inv
-    hit = ok & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0) & (t >= 0.0)
+    # a small barycentric tolerance, so that a ray through an edge or a vertex hits its triangles despite rounding
+    hit = ok & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1.0 + 1e-9) & (t >= 0.0)
     return np.where(hit, t, np.inf)
 
 

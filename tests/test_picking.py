@@ -64,3 +64,23 @@ def test_pick_from_below_selects_bottom_vertex(patch_surface):
     v = int(bottom[np.argmin(np.linalg.norm(rest[bottom, :2] - [-0.02, 0.03], axis=1))])
     hit = pick_vertex(rest[v] - [0.0, 0.0, 0.1], np.array([0.0, 0.0, 1.0]), rest, faces)
     assert hit is not None and hit[0] == v
+
+
+def test_ray_aimed_at_a_vertex_picks_it_despite_rounding():
+    """A ray from an oblique camera through a vertex shared by many triangles of a thin slab (two layers, as the
+    patch) picks that vertex on the near layer: rounding at the triangles' corners does not let it slip through."""
+    rng = np.random.default_rng(3)
+    n = 9
+    axis = np.linspace(-0.05, 0.05, n)
+    g = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
+    g += rng.normal(scale=1e-4, size=g.shape)  # awkward coordinates, as a deformed mesh has
+    corners = [i * n + j for i in range(n - 1) for j in range(n - 1)]
+    quads = [(k, k + n, k + n + 1, k + 1) for k in corners]
+    tris = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    top = np.column_stack([g, np.full(len(g), 0.0015)])
+    bottom = np.column_stack([g, np.full(len(g), -0.0015)])
+    verts, faces = np.concatenate([top, bottom]), np.concatenate([tris, tris + len(g)])
+    camera = np.array([0.0, -0.1, 0.1])
+    for vertex in range(len(g)):
+        hit = pick_vertex(camera, verts[vertex] - camera, verts, faces)
+        assert hit is not None and hit[0] == vertex, (vertex, hit)
