@@ -187,24 +187,30 @@ def phases_per_iteration(model, horizon: int, substeps: int, iterations: int) ->
 
 
 def bench_scene(label: str):
-    """(scene, predictor colouring) of a bench label: a scene name, optionally ``@colouring``
-    (``sim.mesh.COLOURINGS``; default the MPPI predictor's, ``MPPIConfig.colouring``), e.g. ``liver@separate``
-    for the tets' and attachments' colours apart. The colouring is the predictor's (the rollouts are what is
-    timed); the plant state the bench starts from is in the scene's own."""
+    """The predictor's scene of a bench label: a scene name, optionally ``@colouring`` (``sim.mesh.COLOURINGS``;
+    default the MPPI predictor's, ``MPPIConfig.colouring``) and ``/cap`` (the largest colour,
+    ``MPPIConfig.max_colour_size``; an integer or ``none``; default the predictor's), e.g. ``liver@separate`` for
+    the tets' and attachments' colours apart or ``liver/none`` for DSATUR's colours uncapped. The colouring is the
+    predictor's (the rollouts are what is timed); the plant state the bench starts from is in the scene's own."""
     from sim.mesh import COLOURINGS
     from sim.scenes import make_scene
 
-    name, _, colouring = label.partition("@")
+    rest, _, cap_text = label.partition("/")
+    name, _, colouring = rest.partition("@")
     if colouring and colouring not in COLOURINGS:
         raise ValueError(f"colouring {colouring!r} in scene label {label!r} is not one of {COLOURINGS}")
-    if not colouring:
-        try:
-            from control.mppi import MPPIConfig
+    scene = make_scene(name)
+    try:
+        from control.mppi import MPPIConfig
 
-            colouring = MPPIConfig.colouring
-        except ImportError:  # the sim mode runs without control/ (the scene's own colouring then)
-            colouring = make_scene(name).colouring
-    return make_scene(name), colouring
+        colouring, cap = colouring or MPPIConfig.colouring, MPPIConfig.max_colour_size
+    except ImportError:  # the sim mode runs without control/ (the scene's own colouring then)
+        colouring, cap = colouring or scene.colouring, scene.max_colour_size
+    if cap_text:
+        if cap_text != "none" and not (cap_text.isdigit() and int(cap_text) >= 1):
+            raise ValueError(f"colour cap {cap_text!r} in scene label {label!r} must be an integer >= 1 or 'none'")
+        cap = None if cap_text == "none" else int(cap_text)
+    return dataclasses.replace(scene, colouring=colouring, max_colour_size=cap)
 
 
 def bench_task(scene, model):
@@ -274,10 +280,10 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
     from control.mppi import MPPI, MPPIConfig
     from sim.types import make_state
 
-    scene, colouring = bench_scene(scene_name)
+    scene = bench_scene(scene_name)
     cfg = MPPIConfig.gpu(rollouts=M, horizon=settings["horizon"], substeps=settings["substeps"],
                          iterations=settings["iterations"], dt=settings["dt"], use_cuda_graph=graph,
-                         colouring=colouring)  # fmt: skip
+                         colouring=scene.colouring, max_colour_size=scene.max_colour_size)  # fmt: skip
     probe = scene.build(device="cpu")
     mppi = MPPI(scene, bench_task(scene, probe), cfg, device=device)
     configure(mppi.solver, schedule)
@@ -296,8 +302,7 @@ def bench_sim_case(scene_name: str, M: int, device: str, schedule: str, reps: in
     from sim.solver import XPBDSolver, reset_worlds
     from sim.types import make_control, make_state
 
-    scene, colouring = bench_scene(scene_name)
-    model = dataclasses.replace(scene, colouring=colouring).build(device=device)  # the predictor's model
+    model = bench_scene(scene_name).build(device=device)  # the predictor's model
     solver = XPBDSolver(model, substeps=settings["substeps"], iterations=settings["iterations"])
     configure(solver, schedule)
     plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)

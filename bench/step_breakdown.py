@@ -49,12 +49,14 @@ def _timed_graph(device: str, body, reps: int) -> float:
     return statistics.median(times)
 
 
-def breakdown(scene_name: str, M: int, device: str, horizon: int, dt: float, colouring: str, reps: int) -> dict:
+def breakdown(scene_name: str, M: int, device: str, horizon: int, dt: float, colouring: str, reps: int,
+              max_colour_size: int | None = None) -> dict:  # fmt: skip
     from sim.scenes import make_scene
     from sim.solver import XPBDSolver
     from sim.types import make_control, make_state
 
-    model = dataclasses.replace(make_scene(scene_name), colouring=colouring).build(device=device)
+    scene = dataclasses.replace(make_scene(scene_name), colouring=colouring, max_colour_size=max_colour_size)
+    model = scene.build(device=device)
     state, ctl = make_state(model, M), make_control(model, M)
     times = {}
     for sub, it in SETTINGS:
@@ -88,17 +90,19 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--dt", type=float, default=0.1)
     p.add_argument("--colouring", default="dsatur", help="the predictor's colouring (sim.mesh.COLOURINGS)")
+    p.add_argument("--max-colour-size", type=int, default=64, help="the predictor's largest colour (0: no cap)")
     p.add_argument("--reps", type=int, default=20)
     a = p.parse_args()
     head = [f"{s}x{i} ms" for s, i in SETTINGS]
-    print(f"device {wp.get_device(a.device).name}, horizon {a.horizon}, colouring {a.colouring}; "
+    print(f"device {wp.get_device(a.device).name}, horizon {a.horizon}, colouring {a.colouring} (largest colour "
+          f"{a.max_colour_size or 'uncapped'}); "
           f"fit T = H (a + b substeps + c sweeps)")  # fmt: skip
     print("| scene | M | colours | " + " | ".join(head) + " | peaks ms | a us/step | b us/substep | c us/sweep | "
           "us/phase |")  # fmt: skip
     print("|" + "---|" * (len(head) + 8))
     for scene in a.scenes:
         for M in a.rollouts:
-            r = breakdown(scene, M, a.device, a.horizon, a.dt, a.colouring, a.reps)
+            r = breakdown(scene, M, a.device, a.horizon, a.dt, a.colouring, a.reps, a.max_colour_size or None)
             cells = [f"{r['times'][k] * 1e3:.3f}" for k in SETTINGS]
             print(f"| {scene} | {M} | {r['colours']} | " + " | ".join(cells) + f" | {r['peaks'] * 1e3:.3f} | "
                   f"{r['a'] * 1e6:.1f} | {r['b'] * 1e6:.1f} | {r['c'] * 1e6:.1f} | {r['per_phase'] * 1e6:.2f} |",

@@ -75,7 +75,10 @@ class MPPIConfig:
     sensitivity_memory: per-iteration forgetting of the measured rate bound (``kernels.update_sensitivity``).
     colouring: the predictor's Gauss-Seidel colouring (``sim.mesh.COLOURINGS``; the plant keeps its scene's):
     DSATUR colours the liver's tets and attachments in 25 colours, against the plant's 31 + 0 and the 45 of tets
-    and attachments apart, and every colour is one barrier phase of the fused GPU solver.
+    and attachments apart, and every colour is one barrier phase of the fused GPU solver. max_colour_size: at most
+    this many tets and attachments per predictor colour (None: no cap): the fused solver gives a world one lane per
+    element of a colour, so 64 puts a liver world in two warps (26 DSATUR colours instead of 25, largest 64 instead
+    of 82) and 8 worlds in an SM's registers instead of 5.
     rest_at_plant: every iteration the predictor's rest shape is the plant's current state, and the predictor has
     no gravity (the plant's state already carries it): the rollouts see only what the controls change. On the
     original rest shape a softer, truncated predictor sags away from the plant's settled state (liver: 27 mm in
@@ -109,6 +112,7 @@ class MPPIConfig:
     filter_rate: float = 0.5
     sensitivity_memory: float = 0.98
     colouring: str = "dsatur"
+    max_colour_size: int | None = 64
     rest_at_plant: bool = True
     use_cuda_graph: bool | None = None
 
@@ -123,13 +127,14 @@ class MPPIConfig:
             "integral_cap": self.integral_cap >= 0, "filter_rate": 0 < self.filter_rate <= 1,
             "sensitivity_memory": 0 <= self.sensitivity_memory <= 1,
             "shift_fill": self.shift_fill in SHIFT_FILLS, "colouring": self.colouring in COLOURINGS,
+            "max_colour_size": self.max_colour_size is None or self.max_colour_size >= 1,
         }  # fmt: skip
         allowed = {
             "rollouts": ">= 2", "horizon": ">= 1", "dt": "> 0 s", "temperature": "> 0", "ess_fraction": "in (0, 1]",
             "noise_std": ">= 0 m", "noise_beta": "in [0, 1)", "rate_limit": "> 0 m", "substeps": ">= 1",
             "iterations": ">= 1", "stiffness_scale": "> 0", "strain_correction": "in [0, 1]",
             "integral_gain": "in [0, 1]", "integral_radius": "> 0 m", "integral_cap": ">= 0 m",
-            "filter_rate": "in (0, 1]", "sensitivity_memory": "in [0, 1]",
+            "filter_rate": "in (0, 1]", "sensitivity_memory": "in [0, 1]", "max_colour_size": ">= 1 or None",
             "shift_fill": f"one of {SHIFT_FILLS}", "colouring": f"one of {COLOURINGS}",
         }  # fmt: skip
         for key, ok in checks.items():
@@ -171,7 +176,7 @@ class MPPI:
         self.scene = scene
         self.task = task
         self.device = device
-        predictor_scene = dataclasses.replace(scene, colouring=cfg.colouring)
+        predictor_scene = dataclasses.replace(scene, colouring=cfg.colouring, max_colour_size=cfg.max_colour_size)
         E = cfg.stiffness_scale * scene.material.youngs_modulus
         # the predictor's material on the original rest shape: the rollouts' strain and gripper force are measured
         # on it (and the drift correction's plant strain); the plant's own model gives the safety filter its

@@ -54,6 +54,7 @@ def build_model(
     support_height: float = -np.inf,
     support_friction: float = 0.0,
     colouring: str = DEFAULT_COLOURING,
+    max_colour_size: int | None = None,
     device: str = "cpu",
 ) -> Model:
     """Assemble a simulation model.
@@ -67,7 +68,8 @@ def build_model(
         gravity: m/s^2. support_height: z of the support plane (m); -inf for none.
         colouring: how tets and attachments are coloured for the Gauss-Seidel sweep (``sim.mesh.COLOURINGS``);
             it fixes the order of the projections, so models of different colourings differ in rounding-level
-            detail of their trajectories, not in physics.
+            detail of their trajectories, not in physics. max_colour_size: at most this many tets and attachments
+            per colour (``sim.mesh.colour_constraints``; None: no cap).
     """
     nodes = np.asarray(nodes, np.float64)
     tets = np.asarray(tets, np.int64)
@@ -82,7 +84,7 @@ def build_model(
     scale = np.ones(len(tets)) if tet_stiffness_scale is None else np.asarray(tet_stiffness_scale, float)
 
     attach_nodes = np.concatenate([attachments.nodes_a, attachments.nodes_b], axis=1)
-    order, tet_offsets, a_order, a_offsets = colour_constraints(tets, attach_nodes, colouring)
+    order, tet_offsets, a_order, a_offsets = colour_constraints(tets, attach_nodes, colouring, max_colour_size)
     tets = tets[order]
     scale = scale[order]
     monitored = np.ones(len(tets), bool) if strain_monitored is None else np.asarray(strain_monitored, bool)[order]

@@ -119,7 +119,7 @@ def colour_elements(elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def colour_constraints(
-    tets: np.ndarray, attachment_nodes: np.ndarray, method: str = "dsatur"
+    tets: np.ndarray, attachment_nodes: np.ndarray, method: str = "dsatur", max_colour_size: int | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Colour tets and attachments together: within one colour no two constraints (tet or attachment) share a
     node, so a Gauss-Seidel sweep solves a colour's tets and attachments in one parallel phase.
@@ -131,6 +131,11 @@ def colour_constraints(
             mesh order, then each attachment in the first colour free of its nodes: the tets' colours of
             ``colour_elements``; liver 31) or ``"separate"`` (tets first-fit, then the attachments in colours
             of their own after them; liver 31 + 14).
+        max_colour_size: at most this many constraints (tets and attachments) per colour (None: no cap); the
+            method's colours are rebalanced (``_balance``). The fused GPU solver gives a world one lane per
+            constraint of a colour, so the largest colour sets the threads per world: a cap of 64 puts the liver's
+            DSATUR colours (25, largest 82) into 26 of at most 64, two warps, and 8 worlds in an SM's registers
+            instead of 5.
 
     Returns:
         ``tet_order`` (T,), ``tet_offsets`` (C + 1,), ``attach_order`` (A,), ``attach_offsets`` (C + 1,):
@@ -139,6 +144,8 @@ def colour_constraints(
     """
     if method not in COLOURINGS:
         raise ValueError(f"colouring {method!r} is not one of {COLOURINGS}")
+    if max_colour_size is not None and max_colour_size < 1:
+        raise ValueError(f"max_colour_size must be >= 1 or None, got {max_colour_size}")
     tets = np.asarray(tets, int).reshape(-1, 4)
     attachment_nodes = np.asarray(attachment_nodes, int)
     T = len(tets)
@@ -151,6 +158,8 @@ def colour_constraints(
         colour = _first_fit(elements)
     else:
         colour = _dsatur(elements)
+    if max_colour_size is not None:
+        colour = _balance(colour, elements, max_colour_size)
     C = int(colour.max(initial=-1)) + 1
     tet_order, tet_offsets = _sorted_by_colour(colour[:T], C)
     attach_order, attach_offsets = _sorted_by_colour(colour[T:], C)
@@ -180,21 +189,53 @@ def _first_fit(elements: list[np.ndarray]) -> np.ndarray:
     return colour
 
 
+def _conflicts(elements: list[np.ndarray]) -> list[set[int]]:
+    """For each element, the other elements that share a node with it."""
+    by_node: dict[int, list[int]] = {}
+    for e, nodes in enumerate(elements):
+        for n in nodes:
+            by_node.setdefault(int(n), []).append(e)
+    neighbours = [set() for _ in range(len(elements))]
+    for members in by_node.values():
+        for e in members:
+            neighbours[e].update(members)
+    for e, nb in enumerate(neighbours):
+        nb.discard(e)
+    return neighbours
+
+
+def _balance(colour: np.ndarray, elements: list[np.ndarray], max_size: int) -> np.ndarray:
+    """Move elements out of colours larger than ``max_size`` into the smallest colour that has room and none of
+    their neighbours; open a new colour only when no element of an oversized colour can move. Deterministic."""
+    colour = colour.copy()
+    neighbours = _conflicts(elements)
+    members = [set(np.flatnonzero(colour == c).tolist()) for c in range(int(colour.max(initial=-1)) + 1)]
+    while True:
+        big = max(range(len(members)), key=lambda c: len(members[c]), default=None)
+        if big is None or len(members[big]) <= max_size:
+            return colour
+        moved = False
+        for e in sorted(members[big]):
+            taken = {int(colour[j]) for j in neighbours[e]}
+            room = [c for c in range(len(members)) if c != big and c not in taken and len(members[c]) < max_size]
+            if room:
+                d = min(room, key=lambda c: (len(members[c]), c))
+                members[big].discard(e)
+                members[d].add(e)
+                colour[e] = d
+                moved = True
+                if len(members[big]) <= max_size:
+                    break
+        if not moved:
+            members.append(set())  # no element fits elsewhere: one colour more
+
+
 def _dsatur(elements: list[np.ndarray]) -> np.ndarray:
     """DSATUR colouring of the conflict graph (elements sharing a node conflict): repeatedly colour the
     uncoloured element with the most distinct colours among its neighbours (ties: most neighbours, then
     lowest index) with the smallest colour free there. Deterministic."""
     E = len(elements)
-    by_node: dict[int, list[int]] = {}
-    for e, nodes in enumerate(elements):
-        for n in nodes:
-            by_node.setdefault(int(n), []).append(e)
-    neighbours = [set() for _ in range(E)]
-    for members in by_node.values():
-        for e in members:
-            neighbours[e].update(members)
-    for e in range(E):
-        neighbours[e].discard(e)
+    neighbours = _conflicts(elements)
     colour = np.full(E, -1, int)
     saturation = [set() for _ in range(E)]
     heap = [(0, -len(neighbours[e]), e) for e in range(E)]

@@ -59,6 +59,8 @@ class Scene:
     strain_exclusion_radius: float = 0.02
     # Gauss-Seidel colouring of tets and attachments (sim.mesh.COLOURINGS): the order of the projections
     colouring: str = DEFAULT_COLOURING
+    # at most this many tets and attachments per colour (None: no cap; the fused GPU solver's lanes per world)
+    max_colour_size: int | None = None
 
     def __post_init__(self) -> None:
         if self.surface_vertices is None:
@@ -110,7 +112,7 @@ class Scene:
             tet_stiffness_scale=self.tet_stiffness_scale, strain_monitored=monitored,
             gravity=self.gravity if gravity else (0.0, 0.0, 0.0),
             support_height=self.support_height, support_friction=self.support_friction, colouring=self.colouring,
-            device=device,
+            max_colour_size=self.max_colour_size, device=device,
         )  # fmt: skip
 
     def strain_monitored_tets(self, held_nodes: np.ndarray) -> np.ndarray:

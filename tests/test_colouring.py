@@ -20,11 +20,16 @@ def liver_parts():
     return mesh.tets, np.concatenate([att.nodes_a, att.nodes_b], axis=1)
 
 
+@pytest.mark.parametrize("cap", [None, 64, 40])
 @pytest.mark.parametrize("method", COLOURINGS)
-def test_every_colour_is_free_of_shared_nodes(liver_parts, method):
+def test_every_colour_is_free_of_shared_nodes(liver_parts, method, cap):
+    """Every constraint has one colour, no colour is empty or has two constraints on one node, and with a cap
+    no colour holds more than the cap."""
     tets, att = liver_parts
-    t_order, t_off, a_order, a_off = colour_constraints(tets, att, method)
+    t_order, t_off, a_order, a_off = colour_constraints(tets, att, method, cap)
     assert len(t_off) == len(a_off)
+    if cap is not None:
+        assert (np.diff(t_off) + np.diff(a_off)).max() <= cap
     np.testing.assert_array_equal(np.sort(t_order), np.arange(len(tets)))
     np.testing.assert_array_equal(np.sort(a_order), np.arange(len(att)))
     for c in range(len(t_off) - 1):
@@ -54,6 +59,19 @@ def test_first_fit_keeps_the_tet_colours_and_separate_appends_the_attachments(li
     _, t_off, _, a_off = colour_constraints(tets, att, "separate")
     C_t = len(offsets) - 1
     assert np.all(np.diff(a_off)[:C_t] == 0) and np.all(np.diff(t_off)[C_t:] == 0)
+
+
+def test_capped_dsatur_fits_the_liver_in_two_warps_at_one_colour_more(liver_parts):
+    """The cap of MPPIConfig (64: two warps per world on the GPU) costs the liver at most one colour over DSATUR's
+    (25, largest 82): the oversized colours' elements are moved into colours with room, not into new ones."""
+    tets, att = liver_parts
+    free = colour_constraints(tets, att, "dsatur")
+    capped = colour_constraints(tets, att, "dsatur", 64)
+    sizes = lambda c: np.diff(c[1]) + np.diff(c[3])  # noqa: E731
+    assert sizes(free).max() > 64 and sizes(capped).max() <= 64
+    assert len(sizes(capped)) <= len(sizes(free)) + 1
+    with pytest.raises(ValueError, match="max_colour_size"):
+        colour_constraints(tets, att, "dsatur", 0)
 
 
 def test_unknown_colouring_names_the_allowed_values():
