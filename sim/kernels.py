@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import warp as wp
 
+from sim.fast_index import load_float, load_int2, load_mat33, load_vec2, load_vec3, store_vec2, store_vec3
+
 
 @wp.func
 def lame_parameters(youngs: float, poisson: float):
@@ -257,22 +259,27 @@ def solve_tet(
     x: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
 ):
-    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once."""
-    i0 = tets[t, 0]
-    i1 = tets[t, 1]
-    i2 = tets[t, 2]
-    i3 = tets[t, 3]
+    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once. The loads and
+    stores are ``sim.fast_index``'s (contiguous arrays, no index wrapping): this is the GPU solver's hot path."""
+    i0 = load_int2(tets, t, 0)
+    i1 = load_int2(tets, t, 1)
+    i2 = load_int2(tets, t, 2)
+    i3 = load_int2(tets, t, 3)
     mu, lam = tet_lame(w, t, youngs, poisson, stiffness_scale)
+    x0 = load_vec3(x, w, i0)
+    x1 = load_vec3(x, w, i1)
+    x2 = load_vec3(x, w, i2)
+    x3 = load_vec3(x, w, i3)
     d0, d1, d2, d3, lnew = corotated_tet_corrections(
-        x[w, i0], x[w, i1], x[w, i2], x[w, i3],
-        inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3],
-        rest_inv[t], volume[t], mu, lam, inv_h2, lambdas[w, t],
+        x0, x1, x2, x3,
+        load_float(inv_mass, i0), load_float(inv_mass, i1), load_float(inv_mass, i2), load_float(inv_mass, i3),
+        load_mat33(rest_inv, t), load_float(volume, t), mu, lam, inv_h2, load_vec2(lambdas, w, t),
     )  # fmt: skip
-    x[w, i0] = x[w, i0] + d0
-    x[w, i1] = x[w, i1] + d1
-    x[w, i2] = x[w, i2] + d2
-    x[w, i3] = x[w, i3] + d3
-    lambdas[w, t] = lnew
+    store_vec3(x, w, i0, x0 + d0)
+    store_vec3(x, w, i1, x1 + d1)
+    store_vec3(x, w, i2, x2 + d2)
+    store_vec3(x, w, i3, x3 + d3)
+    store_vec2(lambdas, w, t, lnew)
 
 
 @wp.func

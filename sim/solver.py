@@ -123,6 +123,8 @@ class XPBDSolver:
         if state_out is not state_in:
             state_out.assign(state_in)
         x, v = state_out.positions, state_out.velocities
+        if not (x.is_contiguous and s.lambdas.is_contiguous):
+            raise ValueError("XPBDSolver.step needs contiguous state arrays (the tet projection indexes them flat)")
         grip_end = control.gripper_targets if control is not None else state_out.gripper_positions
         if m.num_grippers:
             wp.copy(s.gripper_start, state_out.gripper_positions)
