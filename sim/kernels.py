@@ -243,6 +243,12 @@ def place_grasped_node(
 
 
 @wp.func
+def world_lame(w: int, youngs: wp.array(dtype=float), poisson: wp.array(dtype=float)):
+    """(mu, lambda), Pa, of world ``w``'s material (``w % P``) before the per-tet stiffness scale."""
+    return lame_parameters(youngs[w % youngs.shape[0]], poisson[w % poisson.shape[0]])
+
+
+@wp.func
 def solve_tet(
     w: int,
     t: int,
@@ -259,13 +265,36 @@ def solve_tet(
     x: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
 ):
-    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once. The loads and
-    stores are ``sim.fast_index``'s (contiguous arrays, no index wrapping): this is the GPU solver's hot path."""
+    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once."""
+    mu_w, lam_w = world_lame(w, youngs, poisson)
+    solve_tet_in_world(w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, mu_w, lam_w, inv_h2, x, lambdas)
+
+
+@wp.func
+def solve_tet_in_world(
+    w: int,
+    t: int,
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    mu_w: float,
+    lam_w: float,
+    inv_h2: float,
+    # Data in/out:
+    x: wp.array2d(dtype=wp.vec3),
+    lambdas: wp.array2d(dtype=wp.vec2),
+):
+    """``solve_tet`` with the world's Lame parameters given (``world_lame``; the fused solver takes them once per
+    launch). The loads and stores are ``sim.fast_index``'s (contiguous arrays, no index wrapping): this is the GPU
+    solver's hot path."""
     i0 = load_int2(tets, t, 0)
     i1 = load_int2(tets, t, 1)
     i2 = load_int2(tets, t, 2)
     i3 = load_int2(tets, t, 3)
-    mu, lam = tet_lame(w, t, youngs, poisson, stiffness_scale)
+    scale = load_float(stiffness_scale, t)
     x0 = load_vec3(x, w, i0)
     x1 = load_vec3(x, w, i1)
     x2 = load_vec3(x, w, i2)
@@ -273,7 +302,7 @@ def solve_tet(
     d0, d1, d2, d3, lnew = corotated_tet_corrections(
         x0, x1, x2, x3,
         load_float(inv_mass, i0), load_float(inv_mass, i1), load_float(inv_mass, i2), load_float(inv_mass, i3),
-        load_mat33(rest_inv, t), load_float(volume, t), mu, lam, inv_h2, load_vec2(lambdas, w, t),
+        load_mat33(rest_inv, t), load_float(volume, t), mu_w * scale, lam_w * scale, inv_h2, load_vec2(lambdas, w, t),
     )  # fmt: skip
     store_vec3(x, w, i0, x0 + d0)
     store_vec3(x, w, i1, x1 + d1)

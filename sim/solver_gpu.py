@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.kernels import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet
+from sim.kernels import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet_in_world, world_lame
 
 wp.set_module_options({"enable_backward": False})
 
@@ -110,6 +110,7 @@ def fused_control_step(
     num_grasp = grasp_node.shape[0]
     num_colours = tet_colour_offsets.shape[0] - 1  # attach_colour_offsets has as many colours
     inv_h2 = 1.0 / (h * h)
+    mu_w, lam_w = world_lame(w, youngs, poisson)
     for sub in range(substeps):
         for i in range(lane, num_nodes, nb):
             predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
@@ -129,8 +130,8 @@ def fused_control_step(
                 for j in range(lane, num_t + attach_colour_offsets[c + 1] - attach_colour_offsets[c], nb):
                     if j < num_t:
                         t = t0 + j
-                        solve_tet(
-                            w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
+                        solve_tet_in_world(
+                            w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, mu_w, lam_w, inv_h2, x, lambdas
                         )
                     else:
                         solve_attachment(w, a0 + j, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
