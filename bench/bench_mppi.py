@@ -42,15 +42,16 @@ import sim  # noqa: E402, F401  (sets Warp's kernel cache before Warp initialise
 # --- work counted per element operation (read off sim/kernels.py and Warp's native/svd.h) ---------
 # svd3 (McAdams et al. 2011: A^T A, 4 Jacobi sweeps x 3 conjugations of ~62 ops, quaternion -> V,
 # B = A V, sort, 3 Givens QR): ~1040 ops. One tet projection (solve_tet): F (54) + polar rotation (det 14
-# + 4 scaled Newton steps of ~83: pow, cofactor 27, det 14, reciprocal, 4 x 9 scale / add) ~346 +
+# + 3 scaled Newton steps of ~83: pow, cofactor 27, det 14, reciprocal, 4 x 9 scale / add) ~263 +
 # |F - R| and (F - R) / C (~37) + deviatoric gradient and projection (~130) + second F (66) + det and
-# cofactor (41) + hydrostatic projection (~110) + sums (12): ~800 ops (~1500 with svd3 + R, before the
-# Newton polar; the bench/results/ tables say which count they used). The rollout's safety peaks
+# cofactor (41) + hydrostatic projection (~110) + sums (12): ~715 ops (~800 with 4 Newton steps before
+# 1debee3, ~1500 with svd3 + R before the Newton polar; the bench/results/ tables say which count they used).
+# The rollout's safety peaks
 # (sim/peaks.py, per world and step): per monitored tet F (54) + F^T F (45) + the closed-form largest
 # eigenvalue (~50, acos, cos, sqrt) + log: ~160 ops (1100 with svd3 in the older tables); per (gripper,
 # grasped tet) pair F + Newton polar + stress + nodal forces (~560 ops; 1300 with svd3).
 # Each mul, add, div or sqrt counts 1 (an FMA counts 2).
-FLOP_PER_TET_PROJECTION = 800
+FLOP_PER_TET_PROJECTION = 715
 FLOP_PER_TET_STRAIN = 160
 FLOP_PER_TET_DIAGNOSTIC = 560
 # bytes touched per projection if nothing were cached: 4 indices, Dm^-1, volume, scale, 4 inverse
