@@ -31,7 +31,7 @@ def experiment_cmd(
         rollout_sweep: values of M for the sweep (paper: 300 500 700, affordable on a GPU).
         sweep_repeats: seeds per patch target and M.
         liver: run the liver configurations (--no-liver skips them).
-        liver_plain: also run the liver configurations with plain MPPI (60 iterations at most).
+        liver_plain: also run the liver configurations with plain MPPI (60 iterations at most; not with --no-liver).
         triangulation: run the triangulation (--no-triangulation skips it).
         config: a JSON object of MPPIConfig fields (SI units) applied to every run after the device's defaults,
             e.g. '{"substeps": 1}' for a predictor of 1 substep.

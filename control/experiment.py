@@ -68,7 +68,7 @@ def run_protocol(p: Protocol, log: Callable[[str], None] = print) -> dict[str, l
         out[f"sweep_{m}"] = [_run(n, log, seed=s, rollouts=m, **common) for n in PATCH for s in range(p.sweep_repeats)]
     if p.liver:
         out["liver"] = [_run(n, log, p.config, seed=0, device=p.device) for n in LIVER]
-    if p.liver_plain:
+    if p.liver and p.liver_plain:  # --no-liver skips the liver's plain runs too
         out["liver_plain"] = [_run(n, log, p.config, seed=0, device=p.device, variant="plain", max_iterations=60)
                               for n in LIVER]  # fmt: skip
     if p.triangulation:

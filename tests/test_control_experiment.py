@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from control.experiment import Protocol, write_report
+import control.experiment as experiment
+from control.experiment import Protocol, run_protocol, write_report
 from control.runner import RunResult
 
 
@@ -37,3 +38,20 @@ def test_report_has_tables_machine_and_figures(tmp_path):
     for png in ("patch_errors.png", "patch_plain_errors.png", "liver_errors.png", "triangulation_errors.png"):
         assert (tmp_path / png).stat().st_size > 1000
     assert (tmp_path / "runs.json").exists()
+
+
+def test_protocol_runs_what_it_is_asked_and_passes_the_config_to_every_run(monkeypatch):
+    """--no-liver skips the liver's plain runs too; --config reaches every run (no simulation: runs recorded)."""
+    calls = []
+    monkeypatch.setattr(experiment, "_run", lambda name, log, config=None, **over: calls.append((name, config, over)))
+    cfg = {"substeps": 1}
+    out = run_protocol(Protocol(repeats=1, plain_repeats=1, rollout_sweep=[300], sweep_repeats=1, liver=False,
+                                config=cfg), log=lambda s: None)  # fmt: skip
+    assert set(out) == {"patch", "patch_plain", "sweep_300", "triangulation"}
+    assert not any(name.startswith("liver") for name, _, _ in calls)
+    assert len(calls) == 4 + 4 + 4 + 1 and all(config == cfg for _, config, _ in calls)
+    calls.clear()
+    out = run_protocol(Protocol(repeats=1, plain_repeats=0, rollout_sweep=[], sweep_repeats=0, triangulation=False),
+                       log=lambda s: None)  # fmt: skip
+    assert len(out["liver"]) == 4 and len(out["liver_plain"]) == 4
+    assert [over.get("variant") for name, _, over in calls if name.startswith("liver")] == [None] * 4 + ["plain"] * 4
