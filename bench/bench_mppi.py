@@ -96,16 +96,21 @@ class Row:
 
 
 # ---------------------------------------------------------------------------------------------------
-def accuracy_settings() -> dict:
-    """Solver settings of the accuracy runs: the controller's GPU configuration (M set per row)."""
+def accuracy_settings(predictor: tuple[int, int] | None = None) -> dict:
+    """Solver settings of the accuracy runs: the controller's GPU configuration (M set per row); ``predictor``:
+    (substeps, iterations) instead of its own (``--predictor``)."""
     try:
         from control.mppi import MPPIConfig
 
         cfg = MPPIConfig.gpu()
-        return {"horizon": cfg.horizon, "substeps": cfg.substeps, "iterations": cfg.iterations, "dt": cfg.dt,
-                "source": "control.mppi.MPPIConfig.gpu()"}  # fmt: skip
+        settings = {"horizon": cfg.horizon, "substeps": cfg.substeps, "iterations": cfg.iterations, "dt": cfg.dt,
+                    "source": "control.mppi.MPPIConfig.gpu()"}  # fmt: skip
     except ImportError:
-        return {"horizon": 10, "substeps": 2, "iterations": 2, "dt": 0.1, "source": "fallback (no control/)"}
+        settings = {"horizon": 10, "substeps": 2, "iterations": 2, "dt": 0.1, "source": "fallback (no control/)"}
+    if predictor:
+        note = f"with the predictor {predictor[0]} x {predictor[1]} (--predictor)"
+        settings.update(substeps=int(predictor[0]), iterations=int(predictor[1]), source=f"{settings['source']} {note}")
+    return settings
 
 
 def card_name(device: str) -> str:
@@ -388,10 +393,7 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
     for label in schedules:
         parse_schedule(label)  # refuse a bad label before any work
     reps = int(reps or (30 if is_cuda else 3))
-    settings = accuracy_settings()
-    if predictor:
-        note = f"with the predictor {predictor[0]} x {predictor[1]} (--predictor)"
-        settings.update(substeps=int(predictor[0]), iterations=int(predictor[1]), source=f"{settings['source']} {note}")
+    settings = accuracy_settings(predictor)
     have_mppi = True
     try:
         import control.mppi  # noqa: F401
@@ -506,7 +508,8 @@ def main(argv: list[str] | None = None) -> int:
         "--scenes",
         nargs="+",
         default=["patch", "liver"],
-        help="scene names, each optionally @COLOURING (e.g. liver@separate; sim.mesh.COLOURINGS)",
+        help="scene names, each optionally @COLOURING (sim.mesh.COLOURINGS) and /CAP (largest colour or 'none'), "
+        "e.g. liver@separate, liver/none",
     )
     p.add_argument("--rollouts", nargs="+", type=int, default=None)
     p.add_argument("--schedules", nargs="+", default=None,
@@ -547,10 +550,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--predictor must be SUBSTEPSxITERATIONS, e.g. 1x2, got {a.predictor!r}")
     rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out, predictor=predictor)
     print()
-    settings = accuracy_settings()
-    if predictor:
-        settings.update(substeps=predictor[0], iterations=predictor[1])
-    print(describe(rows, settings))
+    print(describe(rows, accuracy_settings(predictor)))
     print(table(rows))
     return 1 if any(r.error for r in rows) else 0
 

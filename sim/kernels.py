@@ -258,28 +258,6 @@ def solve_tet(
     volume: wp.array(dtype=float),
     stiffness_scale: wp.array(dtype=float),
     inv_mass: wp.array(dtype=float),
-    youngs: wp.array(dtype=float),
-    poisson: wp.array(dtype=float),
-    inv_h2: float,
-    # Data in/out:
-    x: wp.array2d(dtype=wp.vec3),
-    lambdas: wp.array2d(dtype=wp.vec2),
-):
-    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once."""
-    mu_w, lam_w = world_lame(w, youngs, poisson)
-    solve_tet_in_world(w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, mu_w, lam_w, inv_h2, x, lambdas)
-
-
-@wp.func
-def solve_tet_in_world(
-    w: int,
-    t: int,
-    # Model:
-    tets: wp.array2d(dtype=int),
-    rest_inv: wp.array(dtype=wp.mat33),
-    volume: wp.array(dtype=float),
-    stiffness_scale: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
     mu_w: float,
     lam_w: float,
     inv_h2: float,
@@ -287,9 +265,10 @@ def solve_tet_in_world(
     x: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
 ):
-    """``solve_tet`` with the world's Lame parameters given (``world_lame``; the fused solver takes them once per
-    launch). The loads and stores are ``sim.fast_index``'s (contiguous arrays, no index wrapping): this is the GPU
-    solver's hot path."""
+    """Gauss-Seidel projection of one tet (both fixed-corotated constraints), written back at once; ``mu_w``,
+    ``lam_w``: the world's Lame parameters (``world_lame``, taken once per world by the serial and fused solvers).
+    The loads and stores are ``sim.fast_index``'s (contiguous arrays, no index wrapping): this is the GPU solver's
+    hot path."""
     i0 = load_int2(tets, t, 0)
     i1 = load_int2(tets, t, 1)
     i2 = load_int2(tets, t, 2)
@@ -441,7 +420,8 @@ def solve_tetrahedra_gauss_seidel(
 ):
     """One colour of a Gauss-Seidel sweep: tets of a colour share no node, so updates do not race."""
     w, j = wp.tid()
-    solve_tet(w, tet_offset + j, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas)
+    mu_w, lam_w = world_lame(w, youngs, poisson)
+    solve_tet(w, tet_offset + j, tets, rest_inv, volume, stiffness_scale, inv_mass, mu_w, lam_w, inv_h2, x, lambdas)
 
 
 @wp.kernel
@@ -596,6 +576,7 @@ def step_worlds_serial(
     num_nodes = x.shape[1]
     num_tets = tets.shape[0]
     inv_h2 = 1.0 / (h * h)
+    mu_w, lam_w = world_lame(w, youngs, poisson)
     for sub in range(substeps):
         for i in range(num_nodes):
             predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
@@ -607,9 +588,7 @@ def step_worlds_serial(
         for _it in range(iterations):
             for c in range(tet_colour_offsets.shape[0] - 1):  # colour by colour: a colour's tets, then its attachments
                 for t in range(tet_colour_offsets[c], tet_colour_offsets[c + 1]):
-                    solve_tet(
-                        w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, youngs, poisson, inv_h2, x, lambdas
-                    )
+                    solve_tet(w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, mu_w, lam_w, inv_h2, x, lambdas)
                 for a in range(attach_colour_offsets[c], attach_colour_offsets[c + 1]):
                     solve_attachment(w, a, nodes_a, weights_a, nodes_b, weights_b, inv_mass, x)
             if use_support != 0:

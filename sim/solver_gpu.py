@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.kernels import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet_in_world, world_lame
+from sim.kernels import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet, world_lame
 
 wp.set_module_options({"enable_backward": False})
 
@@ -130,7 +130,7 @@ def fused_control_step(
                 for j in range(lane, num_t + attach_colour_offsets[c + 1] - attach_colour_offsets[c], nb):
                     if j < num_t:
                         t = t0 + j
-                        solve_tet_in_world(
+                        solve_tet(
                             w, t, tets, rest_inv, volume, stiffness_scale, inv_mass, mu_w, lam_w, inv_h2, x, lambdas
                         )
                     else:
