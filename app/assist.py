@@ -1,5 +1,10 @@
-"""What the session shows of grasp selection and online identification: the scored grasps of "Suggest grasp"
-(``control.grasp``) and the identified stiffness against the plant's. Called from the session's loop thread."""
+"""Grasp selection and online identification in the session: "Suggest grasp" (``control.grasp``: the scored grasps,
+kept until a grasp is taken or the scene changes), taking a grasp (a suggested one, or a surface vertex picked by
+hand: the scene they reset to), and the identified stiffness against the plant's with its history.
+
+``Assist`` holds that state for one ``app.session.Session``; its ``suggest`` and ``stiffness`` run in the session's
+loop thread, ``take`` and ``grasp_at_vertex`` on the request side (they only read). Units: SI (m, Pa).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,9 @@ import time
 
 import numpy as np
 
-from app.session_types import GraspView, StiffnessView
+import sim
+from app.session_publish import HISTORY_LEN
+from app.session_types import GraspView, StiffnessView, Target
 from control.grasp import GraspConfig, GraspSelector
 from control.identify import Identifier
 from control.loop import LoopSettings
@@ -59,3 +66,69 @@ def stiffness_view(identifier: Identifier | None, plant: Plant, t: float,
     h = np.array(history, float).reshape(-1, 4)
     other = {k: (v, est.std[k]) for k, v in est.values.items() if k != "youngs_modulus"}
     return StiffnessView(E, sd, true, h[:, 0], h[:, 1], h[:, 2], h[:, 3], other)
+
+
+def grasp_at_vertex(scene: sim.Scene, vertex: int, clamped: np.ndarray) -> tuple[sim.Scene | None, str]:
+    """``scene`` with the gripper nearest display-surface ``vertex`` grasping there (its rest position), and a line
+    for the user; None (and why) where ``vertex`` is not on the surface or is clamped (``clamped``: (V,) bool)."""
+    if not 0 <= vertex < len(scene.surface_vertices):
+        return None, f"vertex {vertex} is not on the surface"
+    if clamped[vertex]:
+        return None, f"vertex {vertex} is clamped: it cannot be grasped"
+    p = scene.surface_vertices[vertex]
+    pts = scene.gripper_points.copy()
+    g = int(np.argmin(np.linalg.norm(pts - p, axis=1)))
+    pts[g] = p
+    return scene.with_grippers(pts), f"gripper {g + 1} grasps at vertex {vertex}; scene reset"
+
+
+class Assist:
+    """One session's grasp suggestions and stiffness readout: ``grasps``, the last "Suggest grasp" (None until one
+    succeeds, and again after a grasp is taken or the scene changes: ``forget_grasps``), and the identified
+    stiffness's history (``HISTORY_LEN`` samples ``(t, E, sigma, true E)``)."""
+
+    def __init__(self) -> None:
+        self.grasps: GraspView | None = None
+        self._version = 0  # of the suggestions (the render side redraws when it changes)
+        self._history: collections.deque = collections.deque(maxlen=HISTORY_LEN)
+
+    def forget_grasps(self) -> None:
+        """The suggestions were for the old grasp (a new scene, or a grasp taken)."""
+        self.grasps = None
+
+    def suggest(self, plant: Plant, targets: list[Target], settings: LoopSettings,
+                identifier: Identifier | None) -> tuple[str, str, str] | None:  # fmt: skip
+        """Score candidate grasps from the plant's current state for ``targets`` and their goals (``suggest_grasps``;
+        ``identifier``: the identified E to predict with, if any); on success they become ``grasps``. Returns the
+        notification ``(title, body, level)``; None with no target (nothing to say)."""
+        if not targets:
+            return None
+        task = settings.make_task([t.tet for t in targets], np.stack([t.weights for t in targets]),
+                                  np.stack([t.goal for t in targets]), np.stack([t.rest for t in targets]))  # fmt: skip
+        self._version += 1
+        try:
+            view, text = suggest_grasps(plant, task, settings, identifier, self._version)
+        except ValueError as e:
+            return "Cannot suggest a grasp", str(e), "warning"
+        self.grasps = view
+        return "Grasps suggested", text, "info"
+
+    def take(self, scene: sim.Scene, c: int) -> tuple[sim.Scene | None, str]:
+        """``scene`` with the grippers at suggested grasp set ``c`` (an index into ``grasps``) and a line for the
+        user; None (and why) where there is no such suggestion."""
+        view = self.grasps
+        if view is None or not 0 <= c < len(view.points):
+            return None, "no such suggested grasp (press Suggest grasp first)"
+        pts = view.points[c]
+        where = "; ".join(f"({', '.join(f'{v * 1e3:.0f}' for v in p)}) mm" for p in pts)
+        return scene.with_grippers(pts), f"grasp #{c + 1} taken at {where}; scene reset"
+
+    def stiffness(self, identifier: Identifier | None, plant: Plant, t: float, enabled: bool) -> StiffnessView | None:
+        """The identifier's estimate against the plant's E at the plots' time ``t`` s, with its history (None while
+        identification is not ``enabled``, or before its first fitted step). The history starts again when the
+        plots' clock does."""
+        if not enabled:
+            return None
+        if self._history and t < self._history[-1][0]:  # the plots' clock restarted
+            self._history.clear()
+        return stiffness_view(identifier, plant, t, self._history)

@@ -31,9 +31,9 @@ import numpy as np
 
 import sim
 from app import assist
-from app.session_autonomy import Autonomy, outcome
-from app.session_publish import HISTORY_LEN, Publisher
-from app.session_types import GraspView, Snapshot, StiffnessView, Target, clamp_to_workspace
+from app.session_autonomy import Autonomy
+from app.session_publish import Publisher
+from app.session_types import Snapshot, Target, clamp_to_workspace
 from control.loop import ControllerFactory, LoopSettings
 from control.plant import Plant
 from control.task import target_label
@@ -100,9 +100,7 @@ class Session:
         self.snapshot: Snapshot | None = None
         self.plant_steps = 0  # plant steps taken by this session (the idle loop takes none)
         self.autonomy_steps = 0  # of which controller iterations (every autonomy run of the session)
-        self._stiff_hist: collections.deque = collections.deque(maxlen=HISTORY_LEN)  # (t, E, sigma, true E)
-        self._grasps: GraspView | None = None  # the last "Suggest grasp", until a grasp is taken
-        self._grasp_version = 0
+        self._assist = assist.Assist()  # the last "Suggest grasp" and the identified stiffness's history
         self._load_scene(scene if isinstance(scene, sim.Scene) else sim.make_scene(scene))
 
     @property
@@ -206,16 +204,7 @@ class Session:
 
     def pick_grasp_vertex(self, vertex: int) -> tuple[bool, str]:
         """Move the nearest gripper's grasp to display ``vertex`` (rest position); the scene resets."""
-        if not 0 <= vertex < len(self.scene.surface_vertices):
-            return False, f"vertex {vertex} is not on the surface"
-        if self._vertex_clamped[vertex]:
-            return False, f"vertex {vertex} is clamped: it cannot be grasped"
-        p = self.scene.surface_vertices[vertex]
-        pts = self.scene.gripper_points.copy()
-        g = int(np.argmin(np.linalg.norm(pts - p, axis=1)))
-        pts[g] = p
-        self._push(("scene", self.scene.with_grippers(pts), True))
-        return True, f"gripper {g + 1} grasps at vertex {vertex}; scene reset"
+        return self._regrasp(*assist.grasp_at_vertex(self.scene, vertex, self._vertex_clamped))
 
     def suggest_grasps(self) -> tuple[bool, str]:
         """Score candidate grasps for the current targets and goals (``control.grasp``) in the loop thread; the
@@ -231,13 +220,13 @@ class Session:
     def accept_grasp(self, c: int) -> tuple[bool, str]:
         """Take suggested grasp set ``c`` (an index into ``Snapshot.grasps``): the grippers grasp there; the scene
         resets with the targets and goals kept."""
-        view = self._grasps
-        if view is None or not 0 <= c < len(view.points):
-            return False, "no such suggested grasp (press Suggest grasp first)"
-        pts = view.points[c]
-        self._push(("scene", self.scene.with_grippers(pts), True))
-        where = "; ".join(f"({', '.join(f'{v * 1e3:.0f}' for v in p)}) mm" for p in pts)
-        return True, f"grasp #{c + 1} taken at {where}; scene reset"
+        return self._regrasp(*self._assist.take(self.scene, c))
+
+    def _regrasp(self, scene: sim.Scene | None, text: str) -> tuple[bool, str]:
+        """Reset to ``scene`` (a new grasp; the targets and goals kept), unless None: refused, ``text`` says why."""
+        if scene is not None:
+            self._push(("scene", scene, True))
+        return scene is not None, text
 
     def start_autonomy(self) -> tuple[bool, str]:
         """Hand over to the closed loop from the current state (refused with no target, or with every target
@@ -401,7 +390,7 @@ class Session:
             self._auto.forget()
             self._autonomy_fresh = True
             self._iter_ms = 0.0
-            self._grasps = None  # suggestions were for the old grasp
+            self._assist.forget_grasps()  # suggestions were for the old grasp
             self._dirty = True
 
     def _apply_requests(self) -> None:
@@ -434,47 +423,33 @@ class Session:
                     self._note("Tissue", text)
 
     def _autonomy_step(self) -> np.ndarray | None:
-        """One ``ClosedLoop.step``; the mode goes back to idle when the loop is done. None: no plant step."""
+        """One ``ClosedLoop.step`` (``Autonomy.advance``); the mode goes back to idle when the run ends (done, or a
+        controller error). None: no plant step."""
         with self._lock:
             targets = list(self._targets)
         fresh, self._autonomy_fresh = self._autonomy_fresh, False
-        try:
-            if fresh:  # a hand-over: the plots' clock starts again, and goals out of reach are said now
-                self._pub.timeline.restart()
-            loop = self._auto.loop_for(self.plant, targets, self.settings, fresh=fresh)
-            loop.set_goals(np.stack([t.goal for t in targets]))  # retargets on the fly
-            warning = self._auto.reach_warning(self.plant, loop, self.settings.mppi.rate_limit) if fresh else None
-            if warning:
-                with self._lock:
-                    self._note("Goal may be out of reach", warning, "warning")
-            t0 = time.perf_counter()  # ms/iteration: the step alone (not the loop's build, nor the probe)
-            before = loop.iteration
-            step = loop.last if loop.last.done else loop.step()
-        except Exception as e:  # a controller failure stops autonomy, not the server (no reset)
-            traceback.print_exc()
-            self._auto.forget()
-            with self._lock:
-                self._mode, self._success = "idle", False
-                self._message = f"autonomy stopped: controller error: {type(e).__name__}: {e}"
-                self._note("Controller error", self._message, "error")
-                self._dirty = True
-            return None
-        stepped = step.iteration > before
-        if stepped:
-            self._step_diagnostics = step.diagnostics
+        if fresh:  # a hand-over: the plots' clock starts again, and goals out of reach are said now
+            self._pub.timeline.restart()
+        r = self._auto.advance(self.plant, targets, self.settings, fresh=fresh, warn=self._warn_out_of_reach)
+        if r.stepped:
+            self._step_diagnostics = r.step.diagnostics
             self.plant_steps += 1
             self.autonomy_steps += 1
-            self._iter_ms = (time.perf_counter() - t0) * 1e3
-            self._grip_goal = [p.copy() for p in step.command]
-        self._iteration = step.iteration
-        self._moving = True  # the tissue settles after the run; the idle loop steps until it rests
-        end = outcome(step, loop)
-        if end is not None:
+            self._iter_ms = r.ms
+            self._grip_goal = [p.copy() for p in r.step.command]
+        if r.step is not None:
+            self._iteration = r.step.iteration
+            self._moving = True  # the tissue settles after the run; the idle loop steps until it rests
+        if r.end is not None:
             with self._lock:
-                self._mode, self._success, self._message = "idle", end.success, end.message
-                self._note(end.title, end.message, end.level)
+                self._mode, self._success, self._message = "idle", r.end.success, r.end.message
+                self._note(r.end.title, r.end.message, r.end.level)
                 self._dirty = True
-        return step.command if stepped else None
+        return r.step.command if r.stepped else None
+
+    def _warn_out_of_reach(self, warning: str) -> None:
+        with self._lock:
+            self._note("Goal may be out of reach", warning, "warning")
 
     def _hand_step(self) -> np.ndarray:
         """Idle / teleop: each gripper moves toward its hand-set goal at the rate limit."""
@@ -508,7 +483,9 @@ class Session:
             self.plant, targets, frame, settings=self.settings, stepping=self.stepping, mode=self._mode,
             iteration=self._iteration, ms_per_iteration=self._iter_ms, success=self._success, message=self._message,
             realtime=self._realtime,
-            stiffness=self._stiffness_view(), grasps=self._grasps,
+            stiffness=self._assist.stiffness(self._auto.identify.identifier, self.plant, self._pub.timeline.time,
+                                             self.settings.identify.enabled),
+            grasps=self._assist.grasps,
         )  # fmt: skip
         with self._lock:
             self.snapshot = snap
@@ -517,33 +494,12 @@ class Session:
         """Score candidate grasps from the plant's current state for the current targets and goals (loop thread)."""
         with self._lock:
             targets = list(self._targets)
-        if not targets:
-            return
-        task = self.settings.make_task([t.tet for t in targets], np.stack([t.weights for t in targets]),
-                                       np.stack([t.goal for t in targets]),
-                                       np.stack([t.rest for t in targets]))  # fmt: skip
         identified = self._auto.identify.identifier if self.settings.identify.enabled else None
-        self._grasp_version += 1
-        try:
-            view, text = assist.suggest_grasps(self.plant, task, self.settings, identified, self._grasp_version)
-        except ValueError as e:
-            view, text = None, str(e)
-        with self._lock:
-            if view is None:
-                self._note("Cannot suggest a grasp", text, "warning")
-            else:
-                self._grasps = view
-                self._note("Grasps suggested", text, "info")
-            self._dirty = True
-
-    def _stiffness_view(self) -> StiffnessView | None:
-        """The identifier's estimate against the plant's E, with its history (identification on)."""
-        if not self.settings.identify.enabled:
-            return None
-        t = self._pub.timeline.time
-        if self._stiff_hist and t < self._stiff_hist[-1][0]:  # the plots' clock restarted
-            self._stiff_hist.clear()
-        return assist.stiffness_view(self._auto.identify.identifier, self.plant, t, self._stiff_hist)
+        note = self._assist.suggest(self.plant, targets, self.settings, identified)
+        if note is not None:
+            with self._lock:
+                self._note(*note)
+                self._dirty = True
 
     def _blow_up(self, why: str) -> None:
         with self._lock:

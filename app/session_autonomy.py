@@ -1,5 +1,6 @@
 """Autonomy in the app: the closed loop on the session's plant and targets (rebuilt when they or the settings
-change, restarted at each hand-over), the reach check before a run starts, and the words a finished run ends with.
+change, restarted at each hand-over), the reach check before a run starts, one step of a run (``Autonomy.advance``)
+and the words a finished (or failed) run ends with.
 
 The session (``app/session.py``) calls these from its loop thread only; the physics and the optimisation are
 ``control.ClosedLoop``'s. Units: SI.
@@ -7,6 +8,9 @@ The session (``app/session.py``) calls these from its loop thread only; the phys
 
 from __future__ import annotations
 
+import time
+import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +51,16 @@ def outcome(step: LoopStep, loop: ClosedLoop) -> Outcome | None:
         return Outcome(False, msg, "Goal out of reach", "warning")
     msg = f"stopped at the iteration limit ({loop.max_iterations}): error {errs} mm (goal unreachable?)"
     return Outcome(False, msg, "Autonomy stopped", "warning")
+
+
+@dataclass(frozen=True)
+class Advance:
+    """One autonomy step in the session (``Autonomy.advance``)."""
+
+    step: LoopStep | None  # None: the controller failed (``end`` says how)
+    stepped: bool  # the plant took a step (a controller iteration)
+    ms: float  # the step alone (not the loop's build, nor the reach check), ms; 0 where the plant did not step
+    end: Outcome | None  # how the run ended, if it did (``outcome``, or the controller's error)
 
 
 class Autonomy:
@@ -101,3 +115,26 @@ class Autonomy:
             return None
         return (describe_reach(r, start_mm).capitalize() + ". Autonomy runs anyway and stops if it is held at a limit "
                 "without progress.")  # fmt: skip
+
+    def advance(self, plant: Plant, targets: list[Target], settings: LoopSettings, *, fresh: bool,
+                warn: Callable[[str], None]) -> Advance:  # fmt: skip
+        """One ``ClosedLoop.step`` toward the targets' goals (retargets on the fly; ``fresh``: a hand-over, the loop
+        restarts from the plant's state and the reach check's warning, if any, goes to ``warn`` before the step).
+        A controller failure ends the run (the loop is dropped; the plant is not reset), not the server."""
+        try:
+            loop = self.loop_for(plant, targets, settings, fresh=fresh)
+            loop.set_goals(np.stack([t.goal for t in targets]))
+            warning = self.reach_warning(plant, loop, settings.mppi.rate_limit) if fresh else None
+            if warning:
+                warn(warning)
+            t0 = time.perf_counter()
+            before = loop.iteration
+            step = loop.last if loop.last.done else loop.step()
+        except Exception as e:
+            traceback.print_exc()
+            self.forget()
+            msg = f"autonomy stopped: controller error: {type(e).__name__}: {e}"
+            return Advance(None, False, 0.0, Outcome(False, msg, "Controller error", "error"))
+        stepped = step.iteration > before
+        ms = (time.perf_counter() - t0) * 1e3 if stepped else 0.0
+        return Advance(step, stepped, ms, outcome(step, loop))
