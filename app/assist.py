@@ -18,24 +18,29 @@ import sim
 from app.session_publish import HISTORY_LEN
 from app.session_types import GraspView, StiffnessView, Target
 from control.grasp import GraspConfig, GraspSelector
-from control.identify import Identifier
+from control.identify import Identifier, as_known
 from control.loop import LoopSettings
 from control.plant import Plant
 from control.task import Task
 
 
-def suggest_grasps(plant: Plant, task: Task, settings: LoopSettings, identifier: Identifier | None,
-                   version: int) -> tuple[GraspView, str]:  # fmt: skip
-    """Score candidate grasps for ``task`` from the plant's current state (the device's defaults, the predictor's E:
-    the identified one when ``identifier`` has one, else the prior); the ranked view and a line for the user.
+def suggest_grasps(plant: Plant, task: Task, settings: LoopSettings, identifier: Identifier | None, version: int,
+                   config: GraspConfig | None = None,
+                   nominal: sim.Scene | None = None) -> tuple[GraspView, str]:  # fmt: skip
+    """Score candidate grasps for ``task`` from the plant's current state; the ranked view and a line for the user.
+    ``config``: the selector's settings (default: the device's); its E is the identified one when ``identifier``
+    has one, else ``config.youngs_modulus`` if set, else the predictor's prior. ``nominal``: the scene as the
+    controller knows it (``control.identify.as_known``: a plant-only inclusion stays hidden; default the plant's).
     Raises ValueError where no grasp is reachable."""
     mppi = settings.mppi
-    E = mppi.stiffness_scale * plant.scene.material.youngs_modulus
+    config = config or GraspConfig.for_device(plant.device)
+    scene = plant.scene if nominal is None else as_known(plant.scene, nominal)
+    E = config.youngs_modulus or mppi.stiffness_scale * scene.material.youngs_modulus
     if identifier is not None and identifier.updates:
         E = identifier.youngs_modulus
-    config = dataclasses.replace(GraspConfig.for_device(plant.device), youngs_modulus=E)
+    config = dataclasses.replace(config, youngs_modulus=E)
     t0 = time.perf_counter()
-    sel = GraspSelector(plant.scene, task, plant.state, config, device=plant.device, rate_limit=mppi.rate_limit)
+    sel = GraspSelector(scene, task, plant.state, config, device=plant.device, rate_limit=mppi.rate_limit)
     ranked = sel.select()
     secs = time.perf_counter() - t0
     view = GraspView(
@@ -87,7 +92,8 @@ class Assist:
     succeeds, and again after a grasp is taken or the scene changes: ``forget_grasps``), and the identified
     stiffness's history (``HISTORY_LEN`` samples ``(t, E, sigma, true E)``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, config: GraspConfig | None = None) -> None:
+        self.config = config  # the selector's settings (None: the device's defaults)
         self.grasps: GraspView | None = None
         self._version = 0  # of the suggestions (the render side redraws when it changes)
         self._history: collections.deque = collections.deque(maxlen=HISTORY_LEN)
@@ -96,18 +102,19 @@ class Assist:
         """The suggestions were for the old grasp (a new scene, or a grasp taken)."""
         self.grasps = None
 
-    def suggest(self, plant: Plant, targets: list[Target], settings: LoopSettings,
-                identifier: Identifier | None) -> tuple[str, str, str] | None:  # fmt: skip
+    def suggest(self, plant: Plant, targets: list[Target], settings: LoopSettings, identifier: Identifier | None,
+                nominal: sim.Scene | None = None) -> tuple[str, str, str] | None:  # fmt: skip
         """Score candidate grasps from the plant's current state for ``targets`` and their goals (``suggest_grasps``;
-        ``identifier``: the identified E to predict with, if any); on success they become ``grasps``. Returns the
-        notification ``(title, body, level)``; None with no target (nothing to say)."""
+        ``identifier``: the identified E to predict with, if any; ``nominal``: the scene as the controller knows
+        it); on success they become ``grasps``. Returns the notification ``(title, body, level)``; None with no
+        target (nothing to say)."""
         if not targets:
             return None
         task = settings.make_task([t.tet for t in targets], np.stack([t.weights for t in targets]),
                                   np.stack([t.goal for t in targets]), np.stack([t.rest for t in targets]))  # fmt: skip
         self._version += 1
         try:
-            view, text = suggest_grasps(plant, task, settings, identifier, self._version)
+            view, text = suggest_grasps(plant, task, settings, identifier, self._version, self.config, nominal)
         except ValueError as e:
             return "Cannot suggest a grasp", str(e), "warning"
         self.grasps = view

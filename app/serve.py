@@ -251,7 +251,7 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
         record = output_path(record, ".viser", "--record")
     setup = welcome = None
     if scenario is not None or scene is None:
-        from control.runner import scenario_setup
+        from control.runner import scenario_setup, select_grasps
         from control.scenario import ScenarioError, load_scenario
 
         try:
@@ -260,6 +260,10 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
             else:
                 sc = demo_scenario(device or sim.default_device())
             setup = scenario_setup(sc.with_settings(sets or {}))
+            if setup.auto_grippers:  # point = "auto": selected once here, as ``tissue-mppi run`` does
+                print(f'selecting the grasp of gripper(s) {[g + 1 for g in setup.auto_grippers]} (point = "auto")...')
+                setup, picked = select_grasps(setup)
+                print(f"grasp selected at {picked['selected_mm']} mm in {picked['select_s']:.1f} s")
         except ScenarioError as e:
             raise SystemExit(f"error: {e}") from None
         scene, settings = setup.scene, setup.settings
@@ -270,11 +274,18 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
         sets = sets or {}
         settings = loop_settings({**sets, "run": {**sets.get("run", {}), "device": device or sim.default_device()}})
     try:
-        session = Session(scene, settings=settings, realtime=realtime)
+        session = Session(scene, settings=settings, realtime=realtime, plant_factory=_plant_factory(setup),
+                          grasp=setup.grasp if setup is not None else None)  # fmt: skip
     except (ValueError, OSError) as e:
         raise SystemExit(f"error: cannot load scene {scene!r}: {e}") from None
     if setup is not None:
         welcome = _add_scenario_targets(session, setup, demo=scenario is None)
+        if setup.inclusion is not None:
+            inc = setup.inclusion
+            print(
+                f"the plant has a stiff inclusion ({inc['factor']:g} x within {inc['radius'] * 1e3:g} mm of "
+                f"{np.round(np.asarray(inc['center']) * 1e3, 1).tolist()} mm); the controller's model does not"
+            )
     while not _port_free(host, port) and port < 65535:
         port += 1
     with contextlib.redirect_stdout(io.StringIO()):  # viser's own banner: ``serve`` prints its URL, demo is headless
@@ -286,6 +297,25 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
     if record is not None:
         app._record(True)
     return app
+
+
+def _plant_factory(setup):
+    """The session's plant factory for a scenario with an ``[inclusion]``: the plant of the scenario's tissue has the
+    stiff region (the controller's scene does not: ``Session``), other scenes loaded later do not. None: the
+    default (``settings.make_plant``)."""
+    inc = setup.inclusion if setup is not None else None
+    if inc is None:
+        return None
+    from control.identify import with_inclusion
+
+    mesh = setup.scene.mesh
+
+    def make(scene, settings):
+        if scene.mesh is mesh:  # the scenario's tissue, with any grasp
+            scene = with_inclusion(scene, inc["center"], inc["radius"], inc["factor"])
+        return settings.make_plant(scene)
+
+    return make
 
 
 def _add_scenario_targets(session: Session, setup, *, demo: bool) -> tuple[str, str]:

@@ -34,6 +34,7 @@ from app import assist
 from app.session_autonomy import Autonomy
 from app.session_publish import Publisher
 from app.session_types import Snapshot, Target, clamp_to_workspace
+from control.grasp import GraspConfig
 from control.loop import ControllerFactory, LoopSettings
 from control.plant import Plant
 from control.task import target_label
@@ -68,6 +69,10 @@ class Session:
             iteration takes longer). False: as fast as possible (``set_realtime``); tests step as fast as they like.
         check_reach: before autonomy starts, drive a shadow of the plant toward the goals and warn if a limit
             stops it (``control.reach.ReachProbe``; a plant that is not a ``control.Plant`` is not checked).
+        grasp: "Suggest grasp"'s selector settings (default: the device's, ``GraspConfig.for_device``).
+
+    The controller (and "Suggest grasp") knows the tissue as ``scene`` is, with the plant's material: a plant
+    factory may give the plant more than that (a stiff inclusion), which then stays hidden from them.
     """
 
     def __init__(
@@ -80,6 +85,7 @@ class Session:
         plant_factory: PlantFactory | None = None,
         realtime: bool = True,
         check_reach: bool = True,
+        grasp: GraspConfig | None = None,
     ) -> None:
         settings = settings or LoopSettings.for_device(device or "cpu")
         if device is not None and device != settings.run.device:
@@ -100,7 +106,7 @@ class Session:
         self.snapshot: Snapshot | None = None
         self.plant_steps = 0  # plant steps taken by this session (the idle loop takes none)
         self.autonomy_steps = 0  # of which controller iterations (every autonomy run of the session)
-        self._assist = assist.Assist()  # the last "Suggest grasp" and the identified stiffness's history
+        self._assist = assist.Assist(grasp)  # the last "Suggest grasp" and the identified stiffness's history
         self._load_scene(scene if isinstance(scene, sim.Scene) else sim.make_scene(scene))
 
     @property
@@ -379,6 +385,7 @@ class Session:
             for t in targets:
                 t.tet, t.weights = int(surf.tet[t.vertex]), surf.weights[t.vertex].copy()
             self.scene, self.plant = scene, plant
+            self._auto.identify.nominal = scene  # an inclusion only the plant has stays hidden
             self._vertex_clamped = surf.clamped
             self._targets = targets
             self._grip_goal = [p.copy() for p in plant.gripper_positions()]
@@ -495,7 +502,7 @@ class Session:
         with self._lock:
             targets = list(self._targets)
         identified = self._auto.identify.identifier if self.settings.identify.enabled else None
-        note = self._assist.suggest(self.plant, targets, self.settings, identified)
+        note = self._assist.suggest(self.plant, targets, self.settings, identified, self.scene)
         if note is not None:
             with self._lock:
                 self._note(*note)

@@ -94,6 +94,12 @@ def with_inclusion(scene: Scene, center: np.ndarray, radius: float, factor: floa
     return dataclasses.replace(scene, tet_stiffness_scale=scale)
 
 
+def as_known(plant_scene: Scene, nominal: Scene) -> Scene:
+    """The plant's scene as the controller knows it: the plant's material and grasp, ``nominal``'s stiffness field
+    (an inclusion that only the plant has stays hidden: ``nominal`` is the scene before ``with_inclusion``)."""
+    return dataclasses.replace(plant_scene, tet_stiffness_scale=nominal.tet_stiffness_scale)
+
+
 # ---------------------------------------------------------------------------------------------------- settings
 def _parameters_ok(value) -> bool:
     return isinstance(value, tuple) and 1 <= len(value) == len(set(value)) and all(p in PARAMETERS for p in value)

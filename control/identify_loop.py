@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.identify import Estimate, Identifier, IdentifyConfig, Observation
+from control.identify import Estimate, Identifier, IdentifyConfig, Observation, as_known
 from sim.scenes import Scene
 from sim.types import State
 
@@ -138,11 +138,13 @@ class IdentifyingFactory:
     rebuilds its controller when a setting changes or autonomy restarts; the estimate describes the tissue and
     stays): ``f(plant, task, mppi_config)`` gives MPPI on the plant's scene, with the identifier watching the
     plant while ``config.enabled``. A new scene or grasp starts a new identifier (from the predictor's prior).
-    ``controller`` is the last controller built with identification (None without)."""
+    ``controller`` is the last controller built with identification (None without). ``nominal``: the scene as the
+    controller knows it, where the plant's has an inclusion it must not see (``control.identify.as_known``)."""
 
     def __init__(self, config: IdentifyConfig | None = None, noise: ObservationNoise | None = None) -> None:
         self.config = config or IdentifyConfig()
         self.noise = noise
+        self.nominal: Scene | None = None
         self.identifier: Identifier | None = None
         self.controller: IdentifyingController | None = None
         self._key: tuple | None = None
@@ -150,11 +152,11 @@ class IdentifyingFactory:
     def __call__(self, plant, task, mppi_config):
         from control.mppi import MPPI
 
-        mppi = MPPI(plant.scene, task, mppi_config, device=plant.device)
+        scene = plant.scene if self.nominal is None else as_known(plant.scene, self.nominal)
+        mppi = MPPI(scene, task, mppi_config, device=plant.device)
         if not self.config.enabled:
             self.controller = None
             return mppi
-        scene = plant.scene
         key = (id(scene.mesh), np.asarray(scene.gripper_points).tobytes(), plant.device, self.config)
         if self.identifier is None or key != self._key:
             prior = mppi_config.stiffness_scale * scene.material.youngs_modulus

@@ -12,7 +12,7 @@ import numpy as np
 
 from control.feasibility import check_feasible
 from control.grasp import GraspConfig, GraspSelector
-from control.identify import IdentifyConfig, with_inclusion
+from control.identify import IdentifyConfig, as_known, with_inclusion
 from control.identify_loop import IdentifyingController, identifying_controller
 from control.loop import STALL_WINDOW, TASK_SETTINGS, ClosedLoop, LoopSettings, RunConfig
 from control.mppi import MPPIConfig
@@ -86,7 +86,7 @@ class ScenarioSetup:
         identify = self.settings.identify
         if not identify.enabled and self.inclusion is None:
             return None
-        known = dataclasses.replace(plant.scene, tet_stiffness_scale=self.scene.tet_stiffness_scale)
+        known = as_known(plant.scene, self.scene)
         inc = self.inclusion
         region = (inc["center"], inc["radius"]) if inc is not None and identify.enabled else None
         return identifying_controller(known, identify, region)
@@ -207,7 +207,7 @@ def build_scenario(scenario: Scenario) -> tuple[Scene, Plant, Task, MPPIConfig]:
         setup, _ = select_grasps(setup)
     plant = setup.settings.make_plant(setup.plant_scene)
     task = setup.settings.make_task(*scenario_targets(setup, plant))
-    scene = dataclasses.replace(plant.scene, tet_stiffness_scale=setup.scene.tet_stiffness_scale)  # no inclusion
+    scene = as_known(plant.scene, setup.scene)  # no inclusion
     return scene, plant, task, setup.settings.mppi
 
 

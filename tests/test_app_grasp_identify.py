@@ -72,3 +72,36 @@ def test_identify_stiffness_in_the_app_shows_the_estimate_against_the_plant():
     snap = s.step_once()
     assert s._auto.identify.identifier.estimate().values["youngs_modulus"] != 0.4 * 20e3
     assert abs(s._auto.identify.identifier.youngs_modulus - kept) / kept < 0.2
+
+
+def test_serve_a_scenario_with_an_inclusion_and_an_auto_grasp(tmp_path, capsys):
+    """``serve --scenario``: the [inclusion] is in the plant only (the controller's scene has none) and a
+    ``point = "auto"`` gripper gets its grasp selected before the app opens, as ``tissue-mppi run`` does."""
+    from app.serve import make_app
+    from tests.test_app_matches_run import _free_port
+
+    path = tmp_path / "inclusion.toml"
+    path.write_text(
+        'scene = "patch"\n[[grippers]]\npoint = "auto"\n'
+        "[[targets]]\npoint = [0.035, 0.005, 0.0]\ngoal_offset_mm = [-9.0, 3.0, 0.0]\n"
+        "[inclusion]\ncenter = [0.03, 0.0, 0.0]\nradius_mm = 15\nfactor = 4.0\n"
+        '[controller]\nrollouts = 12\nhorizon = 3\n[run]\ndevice = "cpu"\n'
+    )
+    app = make_app(scenario=path, device="cpu", port=_free_port(), realtime=False)
+    try:
+        s = app.session
+        assert "grasp selected at" in capsys.readouterr().out
+        scale = s.plant.model.tet_stiffness_scale.numpy()
+        assert scale.max() == 4.0 and scale.min() == 1.0  # the plant has the inclusion
+        assert s.scene.tet_stiffness_scale is None
+        s.step_once()
+        assert s.start_autonomy()[0]
+        s.step_once()
+        mppi = s._auto.loop.controller
+        assert mppi.scene.tet_stiffness_scale is None  # the controller does not know it
+        assert mppi.scene.material == s.plant.scene.material
+        s.update_setting("plant", "youngs_modulus", 30e3)  # a rebuilt plant keeps its inclusion
+        s.step_once()
+        assert s.plant.model.tet_stiffness_scale.numpy().max() == 4.0
+    finally:
+        app.server.stop()
