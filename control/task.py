@@ -62,7 +62,7 @@ class Task:
     strain_margin: float = setting(0.8, "(0, 1]", help="the strain and force penalties start at this fraction "
                                    "of their limits")
     force_limit: float = setting(5.0, "> 0", unit="N", section="safety", key="force_limit_n", label="Force limit",
-                                 help="largest gripper reaction force allowed (inf: no limit)")
+                                 help="largest gripper reaction force allowed")
     # fmt: on
     weights: CostWeights = field(default_factory=CostWeights)
 
