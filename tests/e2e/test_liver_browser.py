@@ -1,12 +1,14 @@
 """End to end on the paper-scale liver in a real headless Chromium (issue 11): open ``serve --scene liver``, click a
-liver point, drag its goal 35 mm up and back with the gizmo in the page (two axis drags of 25 mm: back, +y, then up,
-+z), start autonomy, and see the reported error fall below the 2.5 mm tolerance (or, on a CI machine too slow to
+liver point, drag its goal 35 mm up and back with the gizmo in the page (25 mm back, +y, and 25 mm up, +z, along its
+arrows), start autonomy, and see the reported error fall below the 2.5 mm tolerance (or, on a CI machine too slow to
 finish within the test's time budget, below half its start); save a screenshot.
 
-The point is the surface vertex nearest to 6 mm medial, 3 mm in front of and 9 mm below the grasp (on the front face
-under the gripper, where its gizmo does not cover it). The goal gizmo sits beside the gripper's, so each drag grabs
-the goal's arrow where its drawing is farthest on the screen from the gripper's gizmo, and a drag that moved the
-gripper instead (or too little) is undone (Reset scene) and tried again from another point of the arrow.
+The point is a surface vertex on the front face under the grasp (3 mm in front of it, 9-15 mm below, up to 20 mm to
+either side). The goal's gizmo then sits beside the gripper's, and an arrow drawn along one of the gripper's is hard
+to grab (a CI run failed so): the test takes the vertex, and the order of the two drags, whose arrows stay farthest
+on the screen from the gripper's gizmo. Each drag grabs the arrow's outer part where it is clearest; a drag that
+moved the gripper instead is undone (Reset scene), one that fell short or moved the goal off its axis (a plane
+handle) is followed by another, until the goal is within 1 mm of where it should be.
 """
 
 from __future__ import annotations
@@ -33,8 +35,14 @@ pytestmark = pytest.mark.slow
 
 # a scene node's position in its parent's frame (the scene's frame, m: viser's z-up rotation is above it)
 POSITION = "(name) => { const p = window.__viserMutable.nodeRefFromName[name].position; return [p.x, p.y, p.z]; }"
-DRAG_MM = 25.0  # per axis: back (+y) then up (+z), 35.4 mm in all
-TARGET_FROM_GRASP = np.array([-0.006, -0.003, -0.009])  # m
+# where an arrow is grabbed, as a fraction of its length: its outer part (the head at the tip), away from the gizmo's
+# own plane handles near its centre (a drag there moves the goal in a plane)
+GRAB_FRACTIONS = np.linspace(0.6, 0.95, 8)
+DRAG_MM = 25.0  # per axis: back (+y) and up (+z), 35.4 mm in all
+# where the target may be, from the grasp (m): on the front face under the gripper, where its gizmo does not cover it;
+# the test takes the one whose goal arrows stay clearest of the gripper's gizmo on the screen (``_clearest_target``)
+TARGETS_FROM_GRASP = np.array([[x, -0.003, z] for x in (-0.02, -0.012, -0.006, 0.0, 0.006, 0.012, 0.02)
+                               for z in (-0.009, -0.015)])  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +67,30 @@ def _gizmo_points(ext: float) -> np.ndarray:
     return np.concatenate(parts)
 
 
+def _clearest_target(page, V: np.ndarray, grasp: np.ndarray, ext: float) -> tuple[int, tuple[int, int]]:
+    """The surface vertex near ``grasp + TARGETS_FROM_GRASP`` and the order of the two drags (y then z, or z then y)
+    whose goal arrows keep the most screen distance from the gripper's gizmo, in pixels, at their best point: the
+    gizmos sit side by side, and an arrow drawn along one of the gripper's is hard to grab."""
+    scale, f = 5 * 0.02 * ext, GRAB_FRACTIONS[:, None]
+    covered = np.array(page.evaluate(PROJECT, ["/gripper/0", _gizmo_points(ext).tolist()]))
+    best, best_clear = (-1, (1, 2)), -np.inf
+    for off in TARGETS_FROM_GRASP:
+        v = int(np.argmin(np.linalg.norm(V - (grasp + off), axis=1)))
+        (p,) = page.evaluate(VERTICES, [v])
+        for first, second in ((1, 2), (2, 1)):
+            moved = np.array(p) + DRAG_MM * 1e-3 * np.eye(3)[first]
+            clear = []
+            for arrow in (np.array(p) + f * scale * np.eye(3)[first], moved + f * scale * np.eye(3)[second]):
+                px = np.array(page.evaluate(PROJECT, ["/tissue", arrow.tolist()]))
+                clear.append(np.linalg.norm(px[:, None] - covered[None], axis=2).min(axis=1).max())
+            if min(clear) > best_clear:
+                best, best_clear = (v, (first, second)), min(clear)
+    return best
+
+
 def _drag(page, start, end, steps: int = 15) -> None:
     page.mouse.move(*start)
+    page.wait_for_timeout(100)  # let the page see the pointer over the handle before the button goes down
     page.mouse.down()
     for i in range(1, steps + 1):
         page.mouse.move(start[0] + (end[0] - start[0]) * i / steps, start[1] + (end[1] - start[1]) * i / steps)
@@ -80,33 +110,40 @@ def _settled_position(page, name: str, timeout_ms: float) -> np.ndarray:
         page.wait_for_timeout(300)
 
 
-def _drag_goal_along(page, axis: int, to: float, ext: float, grip0: np.ndarray, waits: Waits) -> None:
-    """Drag goal 0's ``axis`` arrow until that coordinate of the goal is ``to`` (m, within 1 mm), grabbing the arrow
-    where it is farthest on the screen from the gripper's gizmo; at most 4 tries."""
+def _drag_goal_to(
+    page, to: np.ndarray, order: tuple[int, ...], ext: float, grip0: np.ndarray, waits: Waits, max_drags: int = 10
+) -> None:
+    """Drag goal 0 by its arrows until it is at ``to`` (3,) m within 1 mm per axis: the first axis of ``order`` that is
+    still off each time (a drag that caught one of the gizmo's plane handles moves two coordinates: a later drag puts
+    the other back). Each drag grabs the arrow where it is farthest on the screen from the gripper's gizmo, and not
+    where a drag along this axis already fell short; a drag that moved the gripper instead is undone (Reset scene)."""
     scale = 5 * 0.02 * ext  # the goal gizmo's size (app/scene_view.py)
-    e = np.eye(3)[axis]
-    fractions = np.linspace(0.3, 0.95, 14)
     gizmo = _gizmo_points(ext).tolist()
-    arrived = (f"() => Math.abs(window.__viserMutable.nodeRefFromName['/goals/0'].position.{'xyz'[axis]} - {to}) "
-               "< 1e-3")  # fmt: skip
-    tried = []
-    for _ in range(4):
+    order = (*order, *(a for a in range(3) if a not in order))
+    tried: dict[int, list[int]] = {a: [] for a in range(3)}
+    for _ in range(max_drags):
         goal = _settled_position(page, "/goals/0", waits.page)
-        if abs(goal[axis] - to) < 1e-3:
+        axis = next((a for a in order if abs(goal[a] - to[a]) >= 1e-3), None)
+        if axis is None:
             return
-        arrow = np.array(page.evaluate(PROJECT, ["/goals/0", [list(f * scale * e) for f in fractions]]))
+        e = np.eye(3)[axis]
+        arrow = np.array(page.evaluate(PROJECT, ["/goals/0", [list(f * scale * e) for f in GRAB_FRACTIONS]]))
         covered = np.array(page.evaluate(PROJECT, ["/gripper/0", gizmo]))
         clearance = np.linalg.norm(arrow[:, None] - covered[None], axis=2).min(axis=1)
-        clearance[tried] = -1.0
+        if len(tried[axis]) == len(GRAB_FRACTIONS):
+            tried[axis] = []
+        clearance[tried[axis]] = -1.0
         k = int(np.argmax(clearance))
-        tried.append(k)
-        a, b = page.evaluate(PROJECT, ["/goals/0", [list(fractions[k] * scale * e),
-                                                    list((fractions[k] * scale + to - goal[axis]) * e)]])  # fmt: skip
+        f = GRAB_FRACTIONS[k]
+        ends = [list(f * scale * e), list((f * scale + to[axis] - goal[axis]) * e)]
+        a, b = page.evaluate(PROJECT, ["/goals/0", ends])
         _drag(page, a, b)
+        arrived = (f"() => Math.abs(window.__viserMutable.nodeRefFromName['/goals/0'].position.{'xyz'[axis]} - "
+                   f"{to[axis]}) < 1e-3")  # fmt: skip
         try:
             page.wait_for_function(arrived, timeout=5_000)
         except Exception:
-            pass  # too little, or not the goal: look again
+            tried[axis].append(k)  # too little, or not the goal: look again, elsewhere on the arrow
         grip = _settled_position(page, "/gripper/0", waits.page)
         if np.abs(grip - grip0).max() > 1e-4:  # the gripper's gizmo took the drag: undo it
             page.get_by_role("button", name="Reset scene").click()
@@ -114,7 +151,11 @@ def _drag_goal_along(page, axis: int, to: float, ext: float, grip0: np.ndarray, 
                                    f" return Math.abs(p.x - {grip0[0]}) + Math.abs(p.y - {grip0[1]}) + "
                                    f"Math.abs(p.z - {grip0[2]}) < 1e-4; }}", timeout=waits.page)  # fmt: skip
     goal = _settled_position(page, "/goals/0", waits.page)
-    assert abs(goal[axis] - to) < 1e-3, f"the goal's {'xyz'[axis]} is {goal[axis]:.4f} m after 4 drags, not {to:.4f}"
+    if np.abs(goal - to).max() >= 1e-3:
+        shot = Path(os.environ.get("TMPDIR", "/tmp")) / "liver_drag_failed.png"
+        page.screenshot(path=str(shot))
+        raise AssertionError(f"the goal is at {np.round(goal * 1e3, 1).tolist()} mm after {max_drags} drags, not "
+                             f"{np.round(to * 1e3, 1).tolist()} mm (screenshot {shot})")  # fmt: skip
 
 
 def test_liver_pick_drag_goal_35mm_autonomy_takes_it_there(browser, liver_server, tmp_path):
@@ -129,9 +170,10 @@ def test_liver_pick_drag_goal_35mm_autonomy_takes_it_there(browser, liver_server
         page.wait_for_function(HAS_NODE, arg="/gripper/0", timeout=waits.work)
         sc = make_scene("liver")
         V, ext = sc.surface_vertices, float(np.ptp(sc.surface_vertices, axis=0).max())
-        v = int(np.argmin(np.linalg.norm(V - (sc.gripper_points[0] + TARGET_FROM_GRASP), axis=1)))
+        v = int(np.argmin(np.linalg.norm(V - (sc.gripper_points[0] + TARGETS_FROM_GRASP[0]), axis=1)))
         _wait_view_settled(page, v, waits.page)
         grip0 = np.array(page.evaluate(POSITION, "/gripper/0"))
+        v, order = _clearest_target(page, V, sc.gripper_points[0], ext)
 
         # click the liver over vertex v: a target appears with its goal on it
         ((x, y),) = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [v])])
@@ -140,10 +182,9 @@ def test_liver_pick_drag_goal_35mm_autonomy_takes_it_there(browser, liver_server
         page.wait_for_function("() => /error \\(mm\\): [0-9]/.test(document.body.innerText)", timeout=waits.page)
         assert "target 1 at vertex" in page.inner_text("body") and _errors(page)[0] < 1.0
 
-        # drag the goal 25 mm back (+y), then 25 mm up (+z), with its gizmo
+        # drag the goal 25 mm back (+y) and 25 mm up (+z) with its gizmo's arrows, in the order that keeps them clear
         goal0 = np.array(page.evaluate(POSITION, "/goals/0"))
-        for axis in (1, 2):
-            _drag_goal_along(page, axis, goal0[axis] + DRAG_MM * 1e-3, ext, grip0, waits)
+        _drag_goal_to(page, goal0 + DRAG_MM * 1e-3 * np.array([0.0, 1.0, 1.0]), order, ext, grip0, waits)
         page.wait_for_function("() => { const m = /error \\(mm\\): ([0-9.]+)/.exec(document.body.innerText);"
                                " return m && parseFloat(m[1]) > 30.0; }", timeout=waits.page)  # fmt: skip
         moved = np.array(page.evaluate(POSITION, "/goals/0")) - goal0
