@@ -1,14 +1,15 @@
 """End to end on the paper-scale liver in a real headless Chromium (issue 11): open ``serve --scene liver``, click a
-liver point, drag its goal 35 mm up and back with the gizmo in the page (25 mm back, +y, and 25 mm up, +z, along its
-arrows), start autonomy, and see the reported error fall below the 2.5 mm tolerance (or, on a CI machine too slow to
-finish within the test's time budget, below half its start); save a screenshot.
+liver point, drag its goal 35 mm up and back with the gizmo in the page (25 mm up, +z, by its arrow, then 25 mm back,
++y, by its xy plane's square), start autonomy, and see the reported error fall below the 2.5 mm tolerance (or, on a
+CI machine too slow to finish within the test's time budget, below half its start); save a screenshot.
 
-The point is a surface vertex on the front face under the grasp (3 mm in front of it, 9-15 mm below, up to 20 mm to
-either side). The goal's gizmo then sits beside the gripper's, and an arrow drawn along one of the gripper's is hard
-to grab (a CI run failed so): the test takes the vertex, and the order of the two drags, whose arrows stay farthest
-on the screen from the gripper's gizmo. Each drag grabs the arrow's outer part where it is clearest; a drag that
-moved the gripper instead is undone (Reset scene), one that fell short or moved the goal off its axis (a plane
-handle) is followed by another, until the goal is within 1 mm of where it should be.
+The point is a surface vertex on the front face under the grasp (3 mm in front of it, 9 mm below, 6-12 mm medial;
+from 15 mm below, 35 mm up and back is out of reach). The goal's gizmo then sits beside the gripper's, and a handle
+drawn over one of the gripper's is hard to grab: the test takes the vertex whose handles stay farthest on the screen
+from the gripper's gizmo. The back move
+uses the plane square, not the y arrow: from the camera's viewpoint that arrow points away, and a drag along it
+overshot or undershot by tens of millimetres (two CI failures). A drag that moved the gripper instead is undone
+(Reset scene), one that fell short is followed by another, until the goal is within 1 mm of where it should be.
 """
 
 from __future__ import annotations
@@ -35,14 +36,22 @@ pytestmark = pytest.mark.slow
 
 # a scene node's position in its parent's frame (the scene's frame, m: viser's z-up rotation is above it)
 POSITION = "(name) => { const p = window.__viserMutable.nodeRefFromName[name].position; return [p.x, p.y, p.z]; }"
-# where an arrow is grabbed, as a fraction of its length: its outer part (the head at the tip), away from the gizmo's
-# own plane handles near its centre (a drag there moves the goal in a plane)
-GRAB_FRACTIONS = np.linspace(0.6, 0.95, 8)
-DRAG_MM = 25.0  # per axis: back (+y) and up (+z), 35.4 mm in all
+# where goal ``name`` is drawn, in its parent's frame (m): its marker's place. A drag moves the gizmo's inner matrix,
+# and the node's own position can lag behind it (after a plane drag it kept its old value; the panel had the new one)
+GOAL_DRAWN = """(name) => { const m = window.__viserMutable.nodeRefFromName; const o = m[name], c = m[name + '/marker'];
+  c.updateMatrixWorld(true); const v = c.getWorldPosition(o.position.clone()); o.parent.worldToLocal(v);
+  return [v.x, v.y, v.z]; }"""
+GOAL = "/goals/0/marker"  # the frame the goal's handles are drawn in (its marker sits at the gizmo's origin)
+# the goal gizmo's handles that the test drags, in its frame as fractions of its size (drei's PivotControls, which
+# viser draws: arrows of lines to 0.8 and heads to 1.0; plane handles as squares from 0.13 to 0.36 on two axes):
+# the z arrow's outer part, away from the plane handles (lifts), and the xy plane's square (moves back or sideways:
+# the y arrow points away from the camera, and a drag along a foreshortened arrow overshoots or undershoots wildly)
+Z_ARROW = np.array([[0.0, 0.0, f] for f in np.linspace(0.6, 0.95, 8)])
+XY_PLANE = np.array([[u, v, 0.0] for u in (0.16, 0.245, 0.33) for v in (0.16, 0.245, 0.33)])
+DRAG_MM = 25.0  # back (+y) and up (+z), 35.4 mm in all
 # where the target may be, from the grasp (m): on the front face under the gripper, where its gizmo does not cover it;
-# the test takes the one whose goal arrows stay clearest of the gripper's gizmo on the screen (``_clearest_target``)
-TARGETS_FROM_GRASP = np.array([[x, -0.003, z] for x in (-0.02, -0.012, -0.006, 0.0, 0.006, 0.012, 0.02)
-                               for z in (-0.009, -0.015)])  # fmt: skip
+# the test takes the one whose goal handles stay clearest of the gripper's gizmo on the screen (``_clearest_target``)
+TARGETS_FROM_GRASP = np.array([[x, -0.003, -0.009] for x in (-0.012, -0.009, -0.006)])
 
 
 @pytest.fixture(scope="module")
@@ -67,24 +76,27 @@ def _gizmo_points(ext: float) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def _clearest_target(page, V: np.ndarray, grasp: np.ndarray, ext: float) -> tuple[int, tuple[int, int]]:
-    """The surface vertex near ``grasp + TARGETS_FROM_GRASP`` and the order of the two drags (y then z, or z then y)
-    whose goal arrows keep the most screen distance from the gripper's gizmo, in pixels, at their best point: the
-    gizmos sit side by side, and an arrow drawn along one of the gripper's is hard to grab."""
-    scale, f = 5 * 0.02 * ext, GRAB_FRACTIONS[:, None]
+def _clearance(page, name: str, points: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """Screen distance (px) of each of ``points`` (K, 3) in node ``name``'s frame from the nearest of ``covered``."""
+    px = np.array(page.evaluate(PROJECT, [name, points.tolist()]))
+    return np.linalg.norm(px[:, None] - covered[None], axis=2).min(axis=1)
+
+
+def _clearest_target(page, V: np.ndarray, grasp: np.ndarray, ext: float) -> int:
+    """The surface vertex near ``grasp + TARGETS_FROM_GRASP`` whose goal handles (the z arrow at the vertex, then the
+    xy plane's square 25 mm above it: the two drags) keep the most screen distance from the gripper's gizmo at their
+    clearest point: the gizmos sit side by side, and a handle drawn over one of the gripper's is hard to grab."""
+    scale = 5 * 0.02 * ext
     covered = np.array(page.evaluate(PROJECT, ["/gripper/0", _gizmo_points(ext).tolist()]))
-    best, best_clear = (-1, (1, 2)), -np.inf
+    best, best_clear = -1, -np.inf
     for off in TARGETS_FROM_GRASP:
         v = int(np.argmin(np.linalg.norm(V - (grasp + off), axis=1)))
         (p,) = page.evaluate(VERTICES, [v])
-        for first, second in ((1, 2), (2, 1)):
-            moved = np.array(p) + DRAG_MM * 1e-3 * np.eye(3)[first]
-            clear = []
-            for arrow in (np.array(p) + f * scale * np.eye(3)[first], moved + f * scale * np.eye(3)[second]):
-                px = np.array(page.evaluate(PROJECT, ["/tissue", arrow.tolist()]))
-                clear.append(np.linalg.norm(px[:, None] - covered[None], axis=2).min(axis=1).max())
-            if min(clear) > best_clear:
-                best, best_clear = (v, (first, second)), min(clear)
+        up = np.array(p) + [0.0, 0.0, DRAG_MM * 1e-3]
+        clear = min(_clearance(page, "/tissue", np.array(p) + Z_ARROW * scale, covered).max(),
+                    _clearance(page, "/tissue", up + XY_PLANE * scale, covered).max())  # fmt: skip
+        if clear > best_clear:
+            best, best_clear = v, clear
     return best
 
 
@@ -103,47 +115,45 @@ def _settled_position(page, name: str, timeout_ms: float) -> np.ndarray:
     node's position may still be on its way)."""
     t_end, last = time.time() + timeout_ms / 1e3, None
     while True:
-        p = np.array(page.evaluate(POSITION, name))
+        p = np.array(page.evaluate(GOAL_DRAWN if name.startswith("/goals/") else POSITION, name))
         if last is not None and np.abs(p - last).max() < 1e-4 or time.time() > t_end:
             return p
         last = p
         page.wait_for_timeout(300)
 
 
-def _drag_goal_to(
-    page, to: np.ndarray, order: tuple[int, ...], ext: float, grip0: np.ndarray, waits: Waits, max_drags: int = 10
-) -> None:
-    """Drag goal 0 by its arrows until it is at ``to`` (3,) m within 1 mm per axis: the first axis of ``order`` that is
-    still off each time (a drag that caught one of the gizmo's plane handles moves two coordinates: a later drag puts
-    the other back). Each drag grabs the arrow where it is farthest on the screen from the gripper's gizmo, and not
-    where a drag along this axis already fell short; a drag that moved the gripper instead is undone (Reset scene)."""
+def _drag_goal_to(page, to: np.ndarray, ext: float, grip0: np.ndarray, waits: Waits, max_drags: int = 10) -> None:
+    """Drag goal 0 until it is at ``to`` (3,) m within 1 mm per axis: by its z arrow while z is off, then by its xy
+    plane's square (x and y at once). Each drag grabs the handle where it is farthest on the screen from the gripper's
+    gizmo, and not where a drag of this handle already fell short; a drag that moved the gripper instead is undone
+    (Reset scene)."""
     scale = 5 * 0.02 * ext  # the goal gizmo's size (app/scene_view.py)
     gizmo = _gizmo_points(ext).tolist()
-    order = (*order, *(a for a in range(3) if a not in order))
-    tried: dict[int, list[int]] = {a: [] for a in range(3)}
+    tried: dict[str, list[int]] = {"z": [], "xy": []}
     for _ in range(max_drags):
         goal = _settled_position(page, "/goals/0", waits.page)
-        axis = next((a for a in order if abs(goal[a] - to[a]) >= 1e-3), None)
-        if axis is None:
+        off = to - goal
+        if np.abs(off).max() < 1e-3:
             return
-        e = np.eye(3)[axis]
-        arrow = np.array(page.evaluate(PROJECT, ["/goals/0", [list(f * scale * e) for f in GRAB_FRACTIONS]]))
+        handle, points, delta = (
+            ("z", Z_ARROW, off * [0, 0, 1]) if abs(off[2]) >= 1e-3 else ("xy", XY_PLANE, off * [1, 1, 0])
+        )
         covered = np.array(page.evaluate(PROJECT, ["/gripper/0", gizmo]))
-        clearance = np.linalg.norm(arrow[:, None] - covered[None], axis=2).min(axis=1)
-        if len(tried[axis]) == len(GRAB_FRACTIONS):
-            tried[axis] = []
-        clearance[tried[axis]] = -1.0
+        clearance = _clearance(page, GOAL, points * scale, covered)
+        if len(tried[handle]) == len(points):
+            tried[handle] = []
+        clearance[tried[handle]] = -1.0
         k = int(np.argmax(clearance))
-        f = GRAB_FRACTIONS[k]
-        ends = [list(f * scale * e), list((f * scale + to[axis] - goal[axis]) * e)]
-        a, b = page.evaluate(PROJECT, ["/goals/0", ends])
+        a, b = page.evaluate(PROJECT, [GOAL, [list(points[k] * scale), list(points[k] * scale + delta)]])
         _drag(page, a, b)
-        arrived = (f"() => Math.abs(window.__viserMutable.nodeRefFromName['/goals/0'].position.{'xyz'[axis]} - "
-                   f"{to[axis]}) < 1e-3")  # fmt: skip
+        axes = [2] if handle == "z" else [0, 1]
+        arrived = " && ".join(f"Math.abs(p[{i}] - {to[i]}) < 1e-3" for i in axes)
         try:
-            page.wait_for_function(arrived, timeout=5_000)
+            page.wait_for_function(
+                f"() => {{ const p = ({GOAL_DRAWN})('/goals/0'); return {arrived}; }}", timeout=5_000
+            )
         except Exception:
-            tried[axis].append(k)  # too little, or not the goal: look again, elsewhere on the arrow
+            tried[handle].append(k)  # too little, or not the goal: look again, elsewhere on the handle
         grip = _settled_position(page, "/gripper/0", waits.page)
         if np.abs(grip - grip0).max() > 1e-4:  # the gripper's gizmo took the drag: undo it
             page.get_by_role("button", name="Reset scene").click()
@@ -173,7 +183,7 @@ def test_liver_pick_drag_goal_35mm_autonomy_takes_it_there(browser, liver_server
         v = int(np.argmin(np.linalg.norm(V - (sc.gripper_points[0] + TARGETS_FROM_GRASP[0]), axis=1)))
         _wait_view_settled(page, v, waits.page)
         grip0 = np.array(page.evaluate(POSITION, "/gripper/0"))
-        v, order = _clearest_target(page, V, sc.gripper_points[0], ext)
+        v = _clearest_target(page, V, sc.gripper_points[0], ext)
 
         # click the liver over vertex v: a target appears with its goal on it
         ((x, y),) = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [v])])
@@ -182,12 +192,12 @@ def test_liver_pick_drag_goal_35mm_autonomy_takes_it_there(browser, liver_server
         page.wait_for_function("() => /error \\(mm\\): [0-9]/.test(document.body.innerText)", timeout=waits.page)
         assert "target 1 at vertex" in page.inner_text("body") and _errors(page)[0] < 1.0
 
-        # drag the goal 25 mm back (+y) and 25 mm up (+z) with its gizmo's arrows, in the order that keeps them clear
-        goal0 = np.array(page.evaluate(POSITION, "/goals/0"))
-        _drag_goal_to(page, goal0 + DRAG_MM * 1e-3 * np.array([0.0, 1.0, 1.0]), order, ext, grip0, waits)
+        # drag the goal 25 mm up (+z, its arrow) and 25 mm back (+y, its xy plane's square) with its gizmo
+        goal0 = np.array(page.evaluate(GOAL_DRAWN, "/goals/0"))
+        _drag_goal_to(page, goal0 + DRAG_MM * 1e-3 * np.array([0.0, 1.0, 1.0]), ext, grip0, waits)
         page.wait_for_function("() => { const m = /error \\(mm\\): ([0-9.]+)/.exec(document.body.innerText);"
                                " return m && parseFloat(m[1]) > 30.0; }", timeout=waits.page)  # fmt: skip
-        moved = np.array(page.evaluate(POSITION, "/goals/0")) - goal0
+        moved = np.array(page.evaluate(GOAL_DRAWN, "/goals/0")) - goal0
         start_error = _errors(page)[0]
         assert np.linalg.norm(moved) > 0.03 and start_error > 30.0, (moved, start_error)
 
