@@ -303,16 +303,13 @@ def _plant_factory(setup):
     """The session's plant factory for a scenario with an ``[inclusion]``: the plant of the scenario's tissue has the
     stiff region (the controller's scene does not: ``Session``), other scenes loaded later do not. None: the
     default (``settings.make_plant``)."""
-    inc = setup.inclusion if setup is not None else None
-    if inc is None:
+    if setup is None or setup.inclusion is None:
         return None
-    from control.identify import with_inclusion
-
     mesh = setup.scene.mesh
 
     def make(scene, settings):
         if scene.mesh is mesh:  # the scenario's tissue, with any grasp
-            scene = with_inclusion(scene, inc["center"], inc["radius"], inc["factor"])
+            scene = setup.with_plant_inclusion(scene)
         return settings.make_plant(scene)
 
     return make

@@ -77,8 +77,12 @@ class ScenarioSetup:
     @property
     def plant_scene(self) -> Scene:
         """The scene the plant is built from: the controller's, with the inclusion."""
+        return self.with_plant_inclusion(self.scene)
+
+    def with_plant_inclusion(self, scene: Scene) -> Scene:
+        """``scene`` (this setup's tissue, with any grasp) as the plant has it: with the inclusion, if any."""
         inc = self.inclusion
-        return self.scene if inc is None else with_inclusion(self.scene, inc["center"], inc["radius"], inc["factor"])
+        return scene if inc is None else with_inclusion(scene, inc["center"], inc["radius"], inc["factor"])
 
     def controller(self, plant: Plant):
         """The ``ClosedLoop`` controller factory: None (plain MPPI on the plant's scene) unless the controller must

@@ -19,6 +19,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _autonomy_to_the_end(s, max_steps: int):
+    """Start autonomy in session ``s`` and step it until the run ends (at most ``max_steps``); the last snapshot."""
+    ok, msg = s.start_autonomy()
+    assert ok, msg
+    for _ in range(max_steps):
+        snap = s.step_once()
+        if snap.mode != "autonomy":
+            break
+    return snap
+
+
 @pytest.mark.parametrize("name, seed", [("patch_1", 0), ("patch_3", 2)])
 def test_app_and_run_take_the_same_iterations_to_the_same_errors(name, seed, tmp_path):
     from app.serve import make_app
@@ -34,12 +45,7 @@ def test_app_and_run_take_the_same_iterations_to_the_same_errors(name, seed, tmp
         s = app.session
         assert s.settings.mppi.seed == seed
         s.step_once()
-        ok, msg = s.start_autonomy()
-        assert ok, msg
-        for _ in range(result.iterations + 5):
-            snap = s.step_once()
-            if snap.mode != "autonomy":
-                break
+        snap = _autonomy_to_the_end(s, result.iterations + 5)
     finally:
         app.server.stop()
     assert snap.success is True and snap.iteration == result.iterations
@@ -61,12 +67,7 @@ def test_default_demo_is_liver_1_and_autonomy_takes_it_there_as_run_does():
         snap = s.step_once()
         assert s.scene.name == "liver" and [t.vertex for t in s.targets] == [2161]
         np.testing.assert_allclose(snap.errors_mm, result.initial_error_mm)
-        ok, msg = s.start_autonomy()
-        assert ok, msg
-        for _ in range(result.iterations + 5):
-            snap = s.step_once()
-            if snap.mode != "autonomy":
-                break
+        snap = _autonomy_to_the_end(s, result.iterations + 5)
     finally:
         app.server.stop()
     assert snap.success is True and snap.iteration == result.iterations

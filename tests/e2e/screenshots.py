@@ -18,7 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from tests.e2e.conftest import CHROMIUM, CHROMIUM_ARGS, _free_port
-from tests.e2e.test_app_browser import HAS_NODE, PROJECT, VERTICES, _close_notifications, _wait_notifications_gone
+from tests.e2e.test_app_browser import (
+    HAS_NODE,
+    PROJECT,
+    VERTICES,
+    _close_notifications,
+    _wait_notifications_gone,
+    drag_goal_arrow,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -71,16 +78,7 @@ def main() -> None:
                 except Exception:
                     page.screenshot(path=str(args.out / "failed.png"))
                     raise
-                scale = 0.1 * float(np.ptp(V, axis=0).max())
-                d = args.goal_dx_mm * 1e-3
-                (ax, ay), (bx, by) = page.evaluate(PROJECT, [f"/goals/{k}", [[0.55 * scale, 0, 0],
-                                                                             [0.55 * scale + d, 0, 0]]])  # fmt: skip
-                page.mouse.move(ax, ay)
-                page.mouse.down()
-                for i in range(1, 11):
-                    page.mouse.move(ax + (bx - ax) * i / 10, ay + (by - ay) * i / 10)
-                    page.wait_for_timeout(40)
-                page.mouse.up()
+                drag_goal_arrow(page, f"/goals/{k}", 0, args.goal_dx_mm * 1e-3, 0.1 * float(np.ptp(V, axis=0).max()))
                 page.wait_for_timeout(800)
             if args.autonomy_s > 0:
                 page.get_by_role("button", name="Start autonomy").click()

@@ -55,6 +55,32 @@ COUNT_MESH_UPDATES = """
 """
 
 
+def drag(page, start, end, steps: int = 10, hover_ms: float = 0) -> None:
+    """A left-button drag from pixel ``start`` to ``end`` in ``steps`` moves 40 ms apart (``hover_ms``: the pointer
+    rests on ``start`` that long before the button goes down)."""
+    page.mouse.move(*start)
+    if hover_ms:
+        page.wait_for_timeout(hover_ms)
+    page.mouse.down()
+    for i in range(1, steps + 1):
+        page.mouse.move(start[0] + (end[0] - start[0]) * i / steps, start[1] + (end[1] - start[1]) * i / steps)
+        page.wait_for_timeout(40)
+    page.mouse.up()
+
+
+def drag_goal_arrow(page, name: str, axis: int, delta: float, scale: float) -> None:
+    """Drag goal gizmo ``name``'s ``axis`` arrow, grabbed at 0.55 of the gizmo's ``scale`` (m), by ``delta`` m."""
+    e = np.eye(3)[axis]
+    a, b = page.evaluate(PROJECT, [name, [list(0.55 * scale * e), list((0.55 * scale + delta) * e)]])
+    drag(page, a, b)
+
+
+def wait_error_above(page, mm: float, timeout_ms: float) -> None:
+    """Until the status line's first target error is over ``mm``."""
+    page.wait_for_function("(mm) => { const m = /error \\(mm\\): ([0-9.]+)/.exec(document.body.innerText);"
+                           " return m && parseFloat(m[1]) > mm; }", arg=mm, timeout=timeout_ms)  # fmt: skip
+
+
 def _errors(page) -> list[float]:
     m = re.search(r"error \(mm\): ([0-9., -]+)", page.inner_text("body"))
     return [float(x) for x in m.group(1).split(",") if x.strip() not in ("", "-")] if m else []
@@ -110,16 +136,8 @@ def test_pick_drag_autonomy_error_falls(page, ws_frames, browser, server_url, wa
     other.close()
 
     # drag the goal's +x arrow about 8 mm (the gizmo's scale is 0.1 x the tissue's size)
-    scale = 0.1 * float(np.ptp(V, axis=0).max())
-    (ax, ay), (bx, by) = page.evaluate(PROJECT, ["/goals/0", [[0.55 * scale, 0, 0], [0.55 * scale + 0.008, 0, 0]]])
-    page.mouse.move(ax, ay)
-    page.mouse.down()
-    for i in range(1, 11):
-        page.mouse.move(ax + (bx - ax) * i / 10, ay + (by - ay) * i / 10)
-        page.wait_for_timeout(40)
-    page.mouse.up()
-    page.wait_for_function("() => { const m = /error \\(mm\\): ([0-9.]+)/.exec(document.body.innerText);"
-                           " return m && parseFloat(m[1]) > 4.0; }", timeout=waits.page)  # fmt: skip
+    drag_goal_arrow(page, "/goals/0", 0, 0.008, 0.1 * float(np.ptp(V, axis=0).max()))
+    wait_error_above(page, 4.0, waits.page)
     start_error = _errors(page)[0]
 
     # hand over to MPPI; the reported error must fall

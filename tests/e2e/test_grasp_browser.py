@@ -9,7 +9,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_app_browser import HAS_NODE, PROJECT, VERTICES, _errors, _wait_view_settled
+from test_app_browser import (
+    HAS_NODE,
+    PROJECT,
+    VERTICES,
+    _errors,
+    _wait_view_settled,
+    drag_goal_arrow,
+    wait_error_above,
+)
 
 pytestmark = pytest.mark.slow
 # where the screenshot of the suggested grasps goes: $TISSUE_MPPI_GRASP_SCREENSHOT (docs/grasp_suggest.png), else tmp
@@ -29,16 +37,8 @@ def test_suggest_a_grasp_accept_it_and_the_error_falls(page, waits, tmp_path):
     page.wait_for_function(HAS_NODE, arg="/goals/0", timeout=waits.page)
 
     # drag the goal's +y arrow about 8 mm (the gizmo's scale is 0.1 x the tissue's size)
-    scale = 0.1 * float(np.ptp(V, axis=0).max())
-    (ax, ay), (bx, by) = page.evaluate(PROJECT, ["/goals/0", [[0, 0.55 * scale, 0], [0, 0.55 * scale + 0.008, 0]]])
-    page.mouse.move(ax, ay)
-    page.mouse.down()
-    for i in range(1, 11):
-        page.mouse.move(ax + (bx - ax) * i / 10, ay + (by - ay) * i / 10)
-        page.wait_for_timeout(40)
-    page.mouse.up()
-    page.wait_for_function("() => { const m = /error \\(mm\\): ([0-9.]+)/.exec(document.body.innerText);"
-                           " return m && parseFloat(m[1]) > 4.0; }", timeout=waits.page)  # fmt: skip
+    drag_goal_arrow(page, "/goals/0", 1, 0.008, 0.1 * float(np.ptp(V, axis=0).max()))
+    wait_error_above(page, 4.0, waits.page)
     start_error = _errors(page)[0]
 
     # suggest: the candidates appear on the tissue; one click on the best one's sphere takes it

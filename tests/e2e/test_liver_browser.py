@@ -30,6 +30,8 @@ from test_app_browser import (
     _errors,
     _wait_notifications_gone,
     _wait_view_settled,
+    drag,
+    wait_error_above,
 )
 
 pytestmark = pytest.mark.slow
@@ -100,16 +102,6 @@ def _clearest_target(page, V: np.ndarray, grasp: np.ndarray, ext: float) -> int:
     return best
 
 
-def _drag(page, start, end, steps: int = 15) -> None:
-    page.mouse.move(*start)
-    page.wait_for_timeout(100)  # let the page see the pointer over the handle before the button goes down
-    page.mouse.down()
-    for i in range(1, steps + 1):
-        page.mouse.move(start[0] + (end[0] - start[0]) * i / steps, start[1] + (end[1] - start[1]) * i / steps)
-        page.wait_for_timeout(40)
-    page.mouse.up()
-
-
 def _settled_position(page, name: str, timeout_ms: float) -> np.ndarray:
     """A node's position once two reads 300 ms apart agree within 0.1 mm (after a drag the server's echo of the
     node's position may still be on its way)."""
@@ -145,7 +137,7 @@ def _drag_goal_to(page, to: np.ndarray, ext: float, grip0: np.ndarray, waits: Wa
         clearance[tried[handle]] = -1.0
         k = int(np.argmax(clearance))
         a, b = page.evaluate(PROJECT, [GOAL, [list(points[k] * scale), list(points[k] * scale + delta)]])
-        _drag(page, a, b)
+        drag(page, a, b, steps=15, hover_ms=100)  # hover: the page sees the pointer on the handle first
         axes = [2] if handle == "z" else [0, 1]
         arrived = " && ".join(f"Math.abs(p[{i}] - {to[i]}) < 1e-3" for i in axes)
         try:
@@ -195,8 +187,7 @@ def test_liver_pick_drag_goal_35mm_autonomy_takes_it_there(browser, liver_server
         # drag the goal 25 mm up (+z, its arrow) and 25 mm back (+y, its xy plane's square) with its gizmo
         goal0 = np.array(page.evaluate(GOAL_DRAWN, "/goals/0"))
         _drag_goal_to(page, goal0 + DRAG_MM * 1e-3 * np.array([0.0, 1.0, 1.0]), ext, grip0, waits)
-        page.wait_for_function("() => { const m = /error \\(mm\\): ([0-9.]+)/.exec(document.body.innerText);"
-                               " return m && parseFloat(m[1]) > 30.0; }", timeout=waits.page)  # fmt: skip
+        wait_error_above(page, 30.0, waits.page)
         moved = np.array(page.evaluate(GOAL_DRAWN, "/goals/0")) - goal0
         start_error = _errors(page)[0]
         assert np.linalg.norm(moved) > 0.03 and start_error > 30.0, (moved, start_error)
