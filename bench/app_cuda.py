@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.app_fps import MeshCounter
 from sim.warp_setup import configure_warp
 
 
@@ -68,47 +69,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-class MeshCounter(threading.Thread):
-    """A websocket client of the app that counts every frame and the frames carrying a tissue vertex update."""
-
-    def __init__(self, port: int) -> None:
-        super().__init__(daemon=True)
-        self.port = port
-        self.frames = 0
-        self.mesh_frames = 0
-        self.stop = threading.Event()
-        self.connected = threading.Event()
-        self.error: str | None = None
-
-    def run(self) -> None:
-        import asyncio
-
-        import viser
-        import websockets
-
-        from bench.app_fps import carries_mesh
-
-        async def main() -> None:
-            async with websockets.connect(f"ws://127.0.0.1:{self.port}", subprotocols=[f"viser-v{viser.__version__}"],
-                                          max_size=None) as ws:  # fmt: skip
-                self.connected.set()
-                while not self.stop.is_set():
-                    try:
-                        msg = await asyncio.wait_for(ws.recv(), timeout=0.5)
-                    except asyncio.TimeoutError:
-                        continue
-                    self.frames += 1
-                    if isinstance(msg, bytes) and carries_mesh(msg):
-                        self.mesh_frames += 1
-
-        try:
-            asyncio.run(main())
-        except Exception as e:  # reported in the table, not a crash of the measurement
-            if not self.stop.is_set():  # (the server closing at the end is no error)
-                self.error = f"{type(e).__name__}: {e}"
-            self.connected.set()
 
 
 class Driver(threading.Thread):

@@ -57,6 +57,46 @@ def count_mesh_frames(port: int, seconds: float, out: dict) -> None:
     asyncio.run(run())
 
 
+class MeshCounter(threading.Thread):
+    """A websocket client of the app (viser protocol, no rendering) on its own thread until ``stop`` is set: counts
+    every frame and, with ``count_mesh``, the frames carrying a tissue vertex update (decoding each frame costs the
+    client CPU: off where a benchmark measures the machine's CPU)."""
+
+    def __init__(self, port: int, count_mesh: bool = True) -> None:
+        super().__init__(daemon=True)
+        self.port = port
+        self.count_mesh = count_mesh
+        self.frames = 0
+        self.mesh_frames = 0
+        self.stop = threading.Event()
+        self.connected = threading.Event()
+        self.error: str | None = None
+
+    def run(self) -> None:
+        import viser
+        import websockets
+
+        async def main() -> None:
+            async with websockets.connect(f"ws://127.0.0.1:{self.port}", subprotocols=[f"viser-v{viser.__version__}"],
+                                          max_size=None) as ws:  # fmt: skip
+                self.connected.set()
+                while not self.stop.is_set():
+                    try:
+                        msg = await asyncio.wait_for(ws.recv(), timeout=0.5)
+                    except asyncio.TimeoutError:
+                        continue
+                    self.frames += 1
+                    if self.count_mesh and isinstance(msg, bytes) and carries_mesh(msg):
+                        self.mesh_frames += 1
+
+        try:
+            asyncio.run(main())
+        except Exception as e:  # reported in the table, not a crash of the measurement
+            if not self.stop.is_set():  # (the server closing at the end is no error)
+                self.error = f"{type(e).__name__}: {e}"
+            self.connected.set()
+
+
 def main() -> None:
     configure_warp()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.app_fps import MeshCounter
 from sim.warp_setup import configure_warp
 
 TICK = os.sysconf("SC_CLK_TCK")
@@ -166,28 +167,6 @@ def attach_browser(url: str):
     return pw, b
 
 
-def ws_client(port: int, stop: threading.Event, out: dict) -> None:
-    """A websocket client that reads every frame (no rendering) until ``stop``."""
-    import asyncio
-
-    import viser
-    import websockets
-
-    async def run() -> None:
-        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                                      max_size=None) as ws:  # fmt: skip
-            n = 0
-            while not stop.is_set():
-                try:
-                    await asyncio.wait_for(ws.recv(), timeout=0.5)
-                    n += 1
-                except asyncio.TimeoutError:
-                    pass
-            out["frames"] = n
-
-    asyncio.run(run())
-
-
 def tab_in_own_session(url: str) -> subprocess.Popen:
     """The headless tab in a process of its own session (as a desktop browser is, apart from the terminal that
     runs the server): Linux shares the CPU between sessions before it looks at threads, and Chromium runs its GPU
@@ -218,17 +197,17 @@ def in_app(scenario: str, iterations: int, browser: str, ws: bool, fps: float | 
     render = threading.Thread(target=app.run, kwargs={"stop": done}, daemon=True)
     render.start()
     pw = b = tab = None
-    stop_ws, ws_out = threading.Event(), {}
+    client = MeshCounter(app.server.get_port(), count_mesh=False) if ws else None  # a sink for the frames
     try:
         if browser == "same":
             pw, b = attach_browser(f"http://127.0.0.1:{app.server.get_port()}")
         elif browser == "own":
             tab = tab_in_own_session(f"http://127.0.0.1:{app.server.get_port()}")
-        if ws:
-            threading.Thread(target=ws_client, args=(app.server.get_port(), stop_ws, ws_out), daemon=True).start()
+        if client is not None:
+            client.start()
         ok, msg = s.start_autonomy()
         assert ok, msg
-        while s.snapshot.iteration < 2:
+        while s.snapshot is None or s.snapshot.iteration < 2:  # the loop may not have published yet
             time.sleep(0.05)
         tid = s._thread.native_id
         status, it0 = [], s.snapshot.iteration
@@ -245,7 +224,8 @@ def in_app(scenario: str, iterations: int, browser: str, ws: bool, fps: float | 
         r["frames_pushed"] = app.frames_pushed
     finally:
         done.set()
-        stop_ws.set()
+        if client is not None:
+            client.stop.set()
         s.close()
         if tab is not None:
             tab.stdin.close()
