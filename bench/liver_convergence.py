@@ -21,7 +21,7 @@ from control.plant import Plant
 from sim import configure_warp
 from sim.scenes import Scene, make_scene
 
-RADII = (0.02, 0.025, 0.03, 0.035, 0.04)  # m
+RADII = (0.02, 0.025, 0.03, 0.035, 0.04, 0.045, 0.05)  # m
 DIRECTIONS = {  # name -> unit direction of the gripper pull (scene frame: +z up, +y posterior, -x right lobe)
     "lift": (0.0, 0.0, 1.0),
     "lift + retract": (0.0, 1.0, 1.0),
