@@ -13,7 +13,7 @@ with global atomics, a stress per tet, and a final pass in which one thread read
 world. Here block ``w`` owns world ``w`` (``wp.launch_tiled``, ``w, lane = wp.tid()``):
 
 1. the lanes split the monitored tets (a compact list: unmonitored tets cost nothing, and the lanes of
-   a warp read consecutive entries) and keep a running max of ``kernels.max_log_stretch`` (closed form,
+   a warp read consecutive entries) and keep a running max of ``elements.max_log_stretch`` (closed form,
    no SVD), reduced with ``wp.tile_max``;
 2. only tets with a grasped corner contribute to F_g, so the host lists once per model the
    (gripper, tet) pairs with a vec4 of corner weights (how often each corner is grasped by g, 0 or 1
@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.kernels import deformation_gradient, elastic_corner_forces, max_log_stretch, polar_rotation, tet_lame
+from sim.elements import deformation_gradient, elastic_corner_forces, max_log_stretch, polar_rotation, tet_lame
 from sim.launch import kernel_inputs
 
 wp.set_module_options({"enable_backward": False})
@@ -62,7 +62,7 @@ def weighted_corner_force(
     # Data in:
     x: wp.array2d(dtype=wp.vec3),
 ) -> wp.vec3:
-    """sum_c corner_weight[c] f_c (N): the elastic nodal forces of tet ``t`` (``kernels.elastic_corner_forces``,
+    """sum_c corner_weight[c] f_c (N): the elastic nodal forces of tet ``t`` (``elements.elastic_corner_forces``,
     as ``tet_strain_and_forces``)."""
     rinv = rest_inv[t]
     f = deformation_gradient(x[w, tets[t, 0]], x[w, tets[t, 1]], x[w, tets[t, 2]], x[w, tets[t, 3]], rinv)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.kernels import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet, world_lame
+from sim.elements import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet, world_lame
 from sim.launch import kernel_inputs
 
 wp.set_module_options({"enable_backward": False})

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from sim import kernels
+from sim import elements
 from sim.scenes import make_scene
 from sim.solver import XPBDSolver
 from sim.types import make_control, make_state
@@ -76,13 +76,13 @@ def test_worlds_are_independent():
 @wp.kernel
 def _polar_kernel(f: wp.array(dtype=wp.mat33), r: wp.array(dtype=wp.mat33)):
     i = wp.tid()
-    r[i] = kernels.polar_rotation(f[i])
+    r[i] = elements.polar_rotation(f[i])
 
 
 @wp.kernel
 def _stretch_kernel(f: wp.array(dtype=wp.mat33), s: wp.array(dtype=float)):
     i = wp.tid()
-    s[i] = kernels.max_log_stretch(f[i])
+    s[i] = elements.max_log_stretch(f[i])
 
 
 def test_max_log_stretch_matches_the_largest_singular_value():
