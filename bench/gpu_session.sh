@@ -118,6 +118,7 @@ else
     "tests/test_gpu_path.py::test_fused_dynamic_shared_matches_parallel_on_cuda"
     "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda"
     "tests/test_peaks.py::test_world_peaks_replay_in_a_cuda_graph"
+    "tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches"
   )
 fi
 

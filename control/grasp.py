@@ -312,6 +312,7 @@ class GraspSelector:
 
         # 2. servo and 3. settle, one world
         ctrl1 = Control(wp.zeros((1, C * G), dtype=wp.vec3, device=self.device))
+        servo_step = _GraphStep(solver, st1, ctrl1, 0.1)
         grip = grip0.copy()
         y = self._points(rep, st1)[0]
         peak_s = np.full(C, -1.0)
@@ -346,7 +347,7 @@ class GraspSelector:
             d = new - grip
             last_move[np.abs(d).reshape(C, -1).max(axis=1) > 1e-7] = k
             ctrl1.gripper_targets.assign(new.reshape(1, C * G, 3).astype(np.float32))
-            solver.step(st1, st1, ctrl1, 0.1)
+            servo_step()
             y_new = self._points(rep, st1)[0]
             if k < plan_steps:  # Broyden: J += (dy - J d) d^T / |d|^2
                 dd = d.reshape(C, 3 * G)
@@ -470,3 +471,36 @@ class GraspSelector:
         self.last_timing = {**self.last_timing, "select_s": time.perf_counter() - t0, "coarse_s": coarse_s,
                             "sets": len(ranked)}  # fmt: skip
         return ranked
+
+
+class _GraphStep:
+    """``solver.step(state, state, control, dt)`` in place, the servo's step. On CUDA it is captured into a graph on
+    its second call (the first loads every kernel module) and replayed from then on: the parallel schedule launches
+    one kernel per colour and sweep (about 5800 per step at the plant's 10 x 10 on the fine liver), and Python's
+    launch overhead, not the GPU, bounded the selection (10-12 s on an H100 for 97 or 321 grasp sets alike). The
+    state and control arrays stay the same, so the graph's pointers stay valid; a failed capture falls back to
+    plain launches."""
+
+    def __init__(self, solver: XPBDSolver, state: State, control: Control, dt: float) -> None:
+        self._solver, self._args = solver, (state, state, control, dt)
+        self._device = state.positions.device
+        self._capture = self._device.is_cuda
+        self._graph = None
+        self._calls = 0
+
+    def __call__(self) -> None:
+        self._calls += 1
+        if self._graph is not None:
+            wp.capture_launch(self._graph)
+            return
+        if self._capture and self._calls >= 2:
+            try:
+                with wp.ScopedCapture(device=self._device) as capture:
+                    self._solver.step(*self._args)
+            except Exception:  # launches inside a failed capture did not run: step without a graph from now on
+                self._capture = False
+            else:
+                self._graph = capture.graph
+                wp.capture_launch(self._graph)
+                return
+        self._solver.step(*self._args)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
 from control.grasp import GraspConfig, GraspSelector, candidate_points
 from control.runner import build_scenario
@@ -119,3 +120,33 @@ def test_the_monitored_tets_of_a_copy_are_the_scenes(sideways):
     for p in candidate_points(scene, 6, task.rest_points):
         nodes = scene.grasped_nodes(p)
         np.testing.assert_array_equal(sel._monitored(nodes), scene.strain_monitored_tets(np.r_[nodes, scene.fixed]))
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+def test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches(monkeypatch):
+    """On CUDA the servo's step is captured once and replayed (control.grasp._GraphStep); the scores must be those of
+    plain launches (the parallel schedule is deterministic), and the graph must have been used."""
+    import control.grasp as grasp
+
+    scene, plant, task, cfg = build_scenario(parse_scenario({**SIDEWAYS, "run": {"device": "cuda"}}))
+    sel = GraspSelector(scene, task, plant.state, GraspConfig(candidates=6, local_candidates=2, refine=0),
+                        device="cuda", rate_limit=cfg.rate_limit)  # fmt: skip
+    sets = grasp.candidate_points(scene, 6, task.rest_points)[:, None]
+    captured = []
+    launch = wp.capture_launch
+    monkeypatch.setattr(grasp.wp, "capture_launch", lambda g: (captured.append(g), launch(g))[1])
+    with_graph = sel.score(sets)
+    assert captured, "the servo never replayed a graph"
+    monkeypatch.setattr(grasp._GraphStep, "__init__", _plain_init(grasp._GraphStep.__init__))
+    plain = sel.score(sets)
+    for a, b in zip(with_graph, plain, strict=True):
+        np.testing.assert_allclose(a.final_error, b.final_error, atol=1e-6)
+        assert a.peak_strain == pytest.approx(b.peak_strain, abs=1e-6)
+
+
+def _plain_init(init):
+    def wrapped(self, *args, **kw):
+        init(self, *args, **kw)
+        self._capture = False
+
+    return wrapped
