@@ -127,9 +127,12 @@ class MPPIConfig:
     @classmethod
     def gpu(cls, **kw) -> MPPIConfig:
         """The paper's budget (M = 300, Np = 10) for a GPU, with the noise halved for the longer horizon
-        (AR(1) perturbations add up over the steps; 1.2 mm per step left the H100 runs wandering) and an
-        effective sample size of 0.05 M = 15 samples (measured: bench/results/h100_controller_sweep.md)."""
-        return cls(**{"rollouts": 300, "horizon": 10, "noise_std": 0.0006, "ess_fraction": 0.05,
+        (AR(1) perturbations add up over the steps; 1.2 mm per step left the H100 runs wandering), an
+        effective sample size of 0.05 M = 15 samples (measured: bench/results/h100_controller_sweep.md) and a
+        predictor of 1 substep x 2 sweeps: on the fine liver 2 x 2 took 6.59 / 12.4 / 52.9 ms per iteration at
+        M = 300 / 700 / 4096 on an H100 and 1 x 2 takes 4.14 / 7.63 / 31.2, with the same success on CUDA (patch
+        200/200 and 40/40, liver-fine 20/20, triangulation-fine 5/5: bench/results/h100_session7.md)."""
+        return cls(**{"rollouts": 300, "horizon": 10, "substeps": 1, "noise_std": 0.0006, "ess_fraction": 0.05,
                       "colour_cap_auto": True, **kw})  # fmt: skip
 
     @classmethod

@@ -86,8 +86,14 @@ def estimates_section(doc: dict, folder: Path) -> list[str]:
         w = _within(ratio)
         lines.append(f"| {_name(r)} | {r['prior']} | {w if w else 'not within 10%'} | {ratio[-1]:.3f} ({std:.3f}) | "
                      f"{r['error_mm'][-1]:.2f} | {r['success_iteration'] or '-'} |")  # fmt: skip
-    worst = max((_within(_ratio(r)) or 99) for r in runs)
-    lines += ["", f"Slowest: within 10% from iteration {worst} on (all {len(runs)} runs)."]
+    within = [_within(_ratio(r)) for r in runs]
+    never = [f"{_name(r)} from {r['prior']} x" for r, w in zip(runs, within, strict=True) if w is None]
+    slowest = max((w for w in within if w is not None), default=None)
+    lines += [
+        "",
+        f"Slowest of the {len(runs) - len(never)} runs that got there: within 10% from iteration {slowest} on"
+        + (f"; not within 10% by the end: {', '.join(never)}." if never else " (all of them)."),
+    ]
     return lines
 
 
