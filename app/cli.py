@@ -87,6 +87,11 @@ def main(argv: list[str] | None = None) -> None:
         _fail(str(e) or type(e).__name__)  # bad input: a mesh, a scenario key, a value out of range, a path
     except OSError as e:
         _fail(f"{e.filename or 'file'}: {e.strerror or e}")
+    except ModuleNotFoundError as e:  # an environment without one of the dependencies (e.g. viser for serve)
+        if not e.name or e.name.split(".")[0] in ("app", "control", "sim", "bench"):
+            _fail(f"internal error (ModuleNotFoundError: {e}); run again with --debug for the traceback", 1)
+        _fail(f"this command needs the Python package {e.name!r}, which is not installed "
+              f"(`pip install -e .` installs the project's dependencies)")  # fmt: skip
     except Exception as e:  # a bug: say so in one line; --debug shows where
         _fail(f"internal error ({type(e).__name__}: {e}); run again with --debug for the traceback", 1)
 
@@ -106,9 +111,10 @@ def _dispatch(argv: list[str]) -> None:
         raise SystemExit(f"error: unknown subcommand {argv[0]!r}; allowed: {', '.join(COMMANDS)} (default: serve)")
     if not argv or argv[0].startswith("-"):
         argv = ["serve", *argv]
-    available = _available()
+    # only the chosen subcommand's module is imported: a headless job (run, experiment, bench) needs no viser
+    chosen = {argv[0]: _load(COMMANDS[argv[0]])}
     with one_line_parse_errors(f"tissue-mppi {argv[0]}"):
-        result = tyro.extras.subcommand_cli_from_dict(available, args=argv, prog="tissue-mppi")
+        result = tyro.extras.subcommand_cli_from_dict(chosen, args=argv, prog="tissue-mppi")
     if isinstance(result, int):
         sys.exit(result)
 

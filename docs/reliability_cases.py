@@ -201,7 +201,20 @@ def cases(d: Path):
          lambda: run(["run", "patch_1", "--set", "controller.rolouts=64"], d)),
         ("`experiment --set run.seed=3`", lambda: run(["experiment", "--set", "run.seed=3"], d)),
         ("`serve --set run.device=cuda`", lambda: run(["serve", "--set", "run.device=cuda"], d)),
+        ("`serve` where viser is not installed", lambda: without_viser(["serve"], d)),
+        ("`experiment --help` where viser is not installed", lambda: without_viser(["experiment", "--help"], d)),
     ]  # fmt: skip
+
+
+def without_viser(args, d: Path):
+    """``args`` with an importable ``viser`` that fails as a missing package would (a GPU box, a slim image)."""
+    stub = d / "noviser" / "viser"
+    stub.mkdir(parents=True, exist_ok=True)
+    (stub / "__init__.py").write_text("raise ModuleNotFoundError('no viser here', name='viser')\n")
+    env = {**_env(), "PYTHONPATH": f"{stub.parent}:{ROOT}", "COLUMNS": "200"}
+    p = subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=d, capture_output=True, text=True, env=env,
+                       timeout=600)  # fmt: skip
+    return p.returncode, p.stdout, p.stderr
 
 
 def shown(status: int, out: str, err: str) -> str:

@@ -407,6 +407,21 @@ def test_help_marks_nothing_required_and_flags_read_well(capsys):
     assert "--no-gravity" in settle and "--no-no-gravity" not in settle
 
 
+def test_headless_subcommands_run_without_the_web_app_installed(tmp_path):
+    """run, experiment and bench import only their own module: a machine without viser (a GPU box, a CI image)
+    can still run the headless jobs, and serve says what is missing."""
+    import os
+
+    (tmp_path / "viser").mkdir()
+    (tmp_path / "viser" / "__init__.py").write_text("raise ModuleNotFoundError('no viser here', name='viser')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
+    for sub in ("run", "experiment", "bench", "settle"):
+        p = cli(sub, "--help", env=env)
+        assert p.returncode == 0 and f"tissue-mppi {sub}" in p.stdout, (sub, p.stderr[-500:])
+    p = cli("serve", "--help", env=env)
+    assert p.returncode == 2 and "needs the Python package 'viser'" in p.stderr and "Traceback" not in p.stderr
+
+
 def test_debug_lets_the_exception_through(tmp_path):
     from app.cli import main
     from control.scenario import ScenarioError
