@@ -4,7 +4,8 @@
 #                command `source .devkit/b/install.sh && bash bench/gpu_main.sh`
 # What session 7 left open on the GPU, most needed first; every step has its own timeout and all end by
 # GPU_MAIN_END_S (default 560 s after the start):
-#   1. the CUDA tests by node id, with the grasp servo's CUDA graph against plain launches (30 s)
+#   1. the CUDA tests by node id: the grasp servo's CUDA graph against plain launches, the app's Session on the
+#      device (teleop, hand-over, retarget, reset, pacing; issue 15), the graph and fused-schedule checks (90 s)
 #   2. bench_grasp on liver-fine with the GPU defaults (the servo replayed from a CUDA graph; issue 14's budget 2 s)
 #   3. the web app on CUDA (bench/app_cuda.py): mesh updates per second at one websocket client, iterations per
 #      second, RSS and GPU memory over the minutes left, real-time pacing then as fast as possible (issue 15)
@@ -35,7 +36,8 @@ else
   TESTS=(tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches
          tests/test_gpu_path.py::test_graph_capture_replays_the_step_on_cuda
          tests/test_gpu_path.py::test_fused_matches_parallel_on_cuda
-         tests/test_peaks.py::test_world_peaks_replay_in_a_cuda_graph)
+         tests/test_peaks.py::test_world_peaks_replay_in_a_cuda_graph
+         "tests/test_session.py::test_session_logic_on_the_device_with_the_real_controller[cuda]")
   GRASP=(--fine --repeats 2); FAST_MIN=1; SAMPLE=()
 fi
 echo "=== 1. CUDA tests ($(el)s)"
