@@ -291,9 +291,11 @@ class GraspSelector:
         # 0. with gravity: each copy settles on its own grasp first (the plant's state settled on another one)
         st1 = make_state(rep.model, 1)
         self._tile(rep, st1)
-        hold = Control(wp.array(grip0.reshape(1, C * G, 3).astype(np.float32), dtype=wp.vec3, device=self.device))
+        # one control array for the settle and the servo, so that their steps share one CUDA graph (_GraphStep)
+        ctrl1 = Control(wp.array(grip0.reshape(1, C * G, 3).astype(np.float32), dtype=wp.vec3, device=self.device))
+        servo_step = _GraphStep(solver, st1, ctrl1, 0.1)
         for _ in range(cfg.settle_steps if cfg.gravity else 0):
-            solver.step(st1, st1, hold, 0.1)
+            servo_step()
         # 1. probe: world 0 holds, world 1 + g * D + a moves gripper g along axis a
         Wp = 1 + G * D
         st = make_state(rep.model, Wp)
@@ -311,8 +313,6 @@ class GraspSelector:
                 J[:, :, g * 3 + np.argmax(axes[a])] = (y[1 + g * D + a] - y[0]).reshape(C, 3 * P) / cfg.probe
 
         # 2. servo and 3. settle, one world
-        ctrl1 = Control(wp.zeros((1, C * G), dtype=wp.vec3, device=self.device))
-        servo_step = _GraphStep(solver, st1, ctrl1, 0.1)
         grip = grip0.copy()
         y = self._points(rep, st1)[0]
         peak_s = np.full(C, -1.0)
@@ -474,12 +474,12 @@ class GraspSelector:
 
 
 class _GraphStep:
-    """``solver.step(state, state, control, dt)`` in place, the servo's step. On CUDA it is captured into a graph on
-    its second call (the first loads every kernel module) and replayed from then on: the parallel schedule launches
-    one kernel per colour and sweep (about 5800 per step at the plant's 10 x 10 on the fine liver), and Python's
-    launch overhead, not the GPU, bounded the selection (10-12 s on an H100 for 97 or 321 grasp sets alike). The
-    state and control arrays stay the same, so the graph's pointers stay valid; a failed capture falls back to
-    plain launches."""
+    """``solver.step(state, state, control, dt)`` in place: the settle's and the servo's step. On CUDA it is captured
+    into a graph on its second call (the first loads every kernel module) and replayed from then on: the parallel
+    schedule launches one kernel per colour and sweep (about 5800 per step at the plant's 10 x 10 on the fine liver),
+    and Python's launch overhead, not the GPU, bounded the selection (10-12 s on an H100 for 97 or 321 grasp sets
+    alike). The state and control arrays stay the same, so the graph's pointers stay valid; a failed capture falls
+    back to plain launches."""
 
     def __init__(self, solver: XPBDSolver, state: State, control: Control, dt: float) -> None:
         self._solver, self._args = solver, (state, state, control, dt)
