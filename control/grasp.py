@@ -481,19 +481,20 @@ class _GraphStep:
     alike). The state and control arrays stay the same, so the graph's pointers stay valid; a failed capture falls
     back to plain launches."""
 
+    graphs = True  # off: plain launches on CUDA too (the test that compares the two)
+
     def __init__(self, solver: XPBDSolver, state: State, control: Control, dt: float) -> None:
         self._solver, self._args = solver, (state, state, control, dt)
         self._device = state.positions.device
-        self._capture = self._device.is_cuda
+        self._capture = self.graphs and self._device.is_cuda
         self._graph = None
-        self._calls = 0
+        self._warm = False  # the first call runs uncaptured: it loads the kernel modules
 
     def __call__(self) -> None:
-        self._calls += 1
         if self._graph is not None:
             wp.capture_launch(self._graph)
             return
-        if self._capture and self._calls >= 2:
+        if self._capture and self._warm:
             try:
                 with wp.ScopedCapture(device=self._device) as capture:
                     self._solver.step(*self._args)
@@ -504,3 +505,4 @@ class _GraphStep:
                 wp.capture_launch(self._graph)
                 return
         self._solver.step(*self._args)
+        self._warm = True

@@ -37,9 +37,10 @@ def toml(d: Path, name: str, body: str) -> str:
     return str(d / name)
 
 
-def run(args, d: Path, preexec=None, timeout=900):
+def run(args, d: Path, preexec=None, timeout=900, env=None):
+    env = {**_env(), "COLUMNS": "200", **(env or {})}
     p = subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=d, capture_output=True, text=True,
-                       timeout=timeout, preexec_fn=preexec, env={**_env(), "COLUMNS": "200"})  # fmt: skip
+                       timeout=timeout, preexec_fn=preexec, env=env)  # fmt: skip
     return p.returncode, p.stdout, p.stderr
 
 
@@ -211,10 +212,7 @@ def without_viser(args, d: Path):
     stub = d / "noviser" / "viser"
     stub.mkdir(parents=True, exist_ok=True)
     (stub / "__init__.py").write_text("raise ModuleNotFoundError('no viser here', name='viser')\n")
-    env = {**_env(), "PYTHONPATH": f"{stub.parent}:{ROOT}", "COLUMNS": "200"}
-    p = subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=d, capture_output=True, text=True, env=env,
-                       timeout=600)  # fmt: skip
-    return p.returncode, p.stdout, p.stderr
+    return run(args, d, timeout=600, env={"PYTHONPATH": f"{stub.parent}:{ROOT}"})
 
 
 def shown(status: int, out: str, err: str) -> str:

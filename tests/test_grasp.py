@@ -137,16 +137,8 @@ def test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches(monkeypat
     monkeypatch.setattr(grasp.wp, "capture_launch", lambda g: (captured.append(g), launch(g))[1])
     with_graph = sel.score(sets)
     assert captured, "the servo never replayed a graph"
-    monkeypatch.setattr(grasp._GraphStep, "__init__", _plain_init(grasp._GraphStep.__init__))
+    monkeypatch.setattr(grasp._GraphStep, "graphs", False)
     plain = sel.score(sets)
     for a, b in zip(with_graph, plain, strict=True):
         np.testing.assert_allclose(a.final_error, b.final_error, atol=1e-6)
         assert a.peak_strain == pytest.approx(b.peak_strain, abs=1e-6)
-
-
-def _plain_init(init):
-    def wrapped(self, *args, **kw):
-        init(self, *args, **kw)
-        self._capture = False
-
-    return wrapped
