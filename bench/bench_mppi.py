@@ -214,7 +214,8 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
     cfg = MPPIConfig.gpu(rollouts=M, horizon=settings["horizon"], substeps=settings["substeps"],
                          iterations=settings["iterations"], dt=settings["dt"], use_cuda_graph=graph,
                          colouring=scene.colouring, max_colour_size=scene.max_colour_size,
-                         colour_cap_auto=False)  # the label's cap (bench_scene resolved '/auto' already)  # fmt: skip
+                         colour_cap_auto=False,  # the label's cap (bench_scene resolved '/auto' already)
+                         peaks_block_dim=settings.get("peaks_block_dim"))  # fmt: skip
     probe = scene.build(device="cpu")
     mppi = MPPI(scene, bench_task(scene, probe), cfg, device=device)
     configure(mppi.solver, schedule)
@@ -329,9 +330,10 @@ def _failed(scene, mode, device, schedule, M, settings, err: BaseException) -> R
 # ---------------------------------------------------------------------------------------------------
 def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, modes=("mppi", "sim"),
         reps=None, out: Path | None = None, quiet=False,
-        predictor: tuple[int, int] | None = None) -> list[Row]:  # fmt: skip
+        predictor: tuple[int, int] | None = None, peaks_block_dim: int | None = None) -> list[Row]:  # fmt: skip
     """Benchmark every (scene, mode, schedule, M); failures become rows with ``error`` set, not crashes.
-    ``predictor``: (substeps, iterations) instead of the accuracy runs' (``MPPIConfig.gpu()``)."""
+    ``predictor``: (substeps, iterations) instead of the accuracy runs' (``MPPIConfig.gpu()``);
+    ``peaks_block_dim``: lanes per world of the rollouts' safety peaks (``MPPIConfig.peaks_block_dim``)."""
     _memoize_colouring()
     is_cuda = wp.get_device(device).is_cuda
     rollouts = tuple(rollouts or (DEFAULT_ROLLOUTS_CUDA if is_cuda else DEFAULT_ROLLOUTS_CPU))
@@ -340,6 +342,9 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
         parse_schedule(label)  # refuse a bad label before any work
     reps = int(reps or (30 if is_cuda else 3))
     settings = accuracy_settings(predictor)
+    if peaks_block_dim:
+        settings.update(peaks_block_dim=int(peaks_block_dim),
+                        source=f"{settings['source']} with {peaks_block_dim} lanes per world for the peaks")  # fmt: skip
     have_mppi = True
     try:
         import control.mppi  # noqa: F401
@@ -472,6 +477,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--predictor", default=None, help="SUBSTEPSxITERATIONS of the predictor (default MPPIConfig.gpu()'s)"
     )
+    p.add_argument("--peaks-block-dim", type=int, default=None,
+                   help="lanes per world of the rollouts' safety peaks (default sim.peaks.default_block_dim)")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument(
         "--merge",
@@ -501,7 +508,10 @@ def main(argv: list[str] | None = None) -> int:
             assert len(predictor) == 2 and min(predictor) >= 1
         except (ValueError, AssertionError):
             p.error(f"--predictor must be SUBSTEPSxITERATIONS, e.g. 1x2, got {a.predictor!r}")
-    rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out, predictor=predictor)
+    if a.peaks_block_dim is not None and not 1 <= a.peaks_block_dim <= 1024:
+        p.error(f"--peaks-block-dim must lie in [1, 1024], got {a.peaks_block_dim}")
+    rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out, predictor=predictor,
+               peaks_block_dim=a.peaks_block_dim)
     print()
     print(describe(rows, accuracy_settings(predictor)))
     print(table(rows))

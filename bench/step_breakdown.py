@@ -22,7 +22,7 @@ import warp as wp
 
 from sim.warp_setup import configure_warp
 
-SETTINGS = ((1, 1), (2, 1), (2, 2), (4, 2), (2, 4))  # (substeps, iterations); the predictor's is (2, 2)
+SETTINGS = ((1, 1), (1, 2), (2, 1), (2, 2), (4, 2), (2, 4))  # (substeps, iterations); the GPU predictor's is (1, 2)
 
 
 def _timed_graph(device: str, body, reps: int) -> float:
@@ -48,7 +48,7 @@ def _timed_graph(device: str, body, reps: int) -> float:
 
 
 def breakdown(scene_name: str, M: int, device: str, horizon: int, dt: float, colouring: str, reps: int,
-              max_colour_size: int | None = None) -> dict:  # fmt: skip
+              max_colour_size: int | None = None, peaks_block_dims: tuple[int, ...] = ()) -> dict:  # fmt: skip
     from sim.scenes import make_scene
     from sim.solver import XPBDSolver
     from sim.types import make_control, make_state
@@ -73,10 +73,19 @@ def breakdown(scene_name: str, M: int, device: str, horizon: int, dt: float, col
             solver.world_peaks(state, peak_s, peak_f)
 
     t_peaks = _timed_graph(device, peaks, reps)
+    peaks_by_dim = {}
+    for nb in peaks_block_dims:  # the same graph of horizon peak launches at other lanes per world
+        other = XPBDSolver(model, substeps=2, iterations=2, peaks_block_dim=nb)
+
+        def peaks_at(other=other):
+            for _ in range(horizon):
+                other.world_peaks(state, peak_s, peak_f)
+
+        peaks_by_dim[nb] = _timed_graph(device, peaks_at, reps)
     A = np.array([[1.0, s, s * i] for s, i in SETTINGS]) * horizon
     (a, b, c), *_ = np.linalg.lstsq(A, np.array([times[k] for k in SETTINGS]), rcond=None)
     colours = len(model.tet_colour_offsets) - 1
-    return {"scene": scene_name, "M": M, "colours": colours, "times": times, "peaks": t_peaks, "a": a, "b": b, "c": c,
+    return {"scene": scene_name, "M": M, "colours": colours, "times": times, "peaks": t_peaks, "peaks_by_dim": peaks_by_dim, "a": a, "b": b, "c": c,
             "per_phase": c / (colours + int(np.isfinite(model.support_height)))}  # fmt: skip
 
 
@@ -91,6 +100,8 @@ def main() -> None:
     p.add_argument("--colouring", default="dsatur", help="the predictor's colouring (sim.mesh.COLOURINGS)")
     p.add_argument("--max-colour-size", type=int, default=64, help="the predictor's largest colour (0: no cap)")
     p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--peaks-block-dims", nargs="+", type=int, default=[],
+                   help="also time the horizon's safety peaks at these lanes per world (a second table)")
     a = p.parse_args()
     head = [f"{s}x{i} ms" for s, i in SETTINGS]
     print(f"device {wp.get_device(a.device).name}, horizon {a.horizon}, colouring {a.colouring} (largest colour "
@@ -99,13 +110,22 @@ def main() -> None:
     print("| scene | M | colours | " + " | ".join(head) + " | peaks ms | a us/step | b us/substep | c us/sweep | "
           "us/phase |")  # fmt: skip
     print("|" + "---|" * (len(head) + 8))
+    by_dim = []
     for scene in a.scenes:
         for M in a.rollouts:
-            r = breakdown(scene, M, a.device, a.horizon, a.dt, a.colouring, a.reps, a.max_colour_size or None)
+            r = breakdown(scene, M, a.device, a.horizon, a.dt, a.colouring, a.reps, a.max_colour_size or None,
+                          tuple(a.peaks_block_dims))  # fmt: skip
+            by_dim.append((scene, M, r["peaks_by_dim"]))
             cells = [f"{r['times'][k] * 1e3:.3f}" for k in SETTINGS]
             print(f"| {scene} | {M} | {r['colours']} | " + " | ".join(cells) + f" | {r['peaks'] * 1e3:.3f} | "
                   f"{r['a'] * 1e6:.1f} | {r['b'] * 1e6:.1f} | {r['c'] * 1e6:.1f} | {r['per_phase'] * 1e6:.2f} |",
                   flush=True)  # fmt: skip
+    if a.peaks_block_dims:
+        print(f"\nsafety peaks, ms per horizon ({a.horizon} launches, one CUDA graph) by lanes per world")
+        print("| scene | M | " + " | ".join(str(nb) for nb in a.peaks_block_dims) + " |")
+        print("|" + "---|" * (len(a.peaks_block_dims) + 2))
+        for scene, M, times in by_dim:
+            print(f"| {scene} | {M} | " + " | ".join(f"{times[nb] * 1e3:.3f}" for nb in a.peaks_block_dims) + " |")
 
 
 if __name__ == "__main__":

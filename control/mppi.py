@@ -117,6 +117,8 @@ class MPPIConfig:
     rest_at_plant: bool = setting(True, help="every iteration the predictor's rest shape is the plant's current "
                                   "state, with no gravity (the plant's state carries it): the rollouts see only "
                                   "what the controls change; off: the paper's predictor on its original rest shape")
+    peaks_block_dim: int | None = setting(None, ">= 1", optional=True, help="lanes per world of the rollouts' "
+                                          "safety peaks (sim.peaks; None: sim.peaks.default_block_dim)")
     use_cuda_graph: bool | None = setting(None, kind=bool, optional=True,
                                           help="capture the iteration as a CUDA graph (None: on CUDA)")
     # fmt: on
@@ -174,7 +176,8 @@ class MPPI:
         # on it (and the drift correction's plant strain); the plant's own model gives the safety filter its
         # strain and force, and the tet order of the task's point_tet
         self._measure_model = predictor_scene.build(device=device, gravity=cfg.gravity).with_material(youngs_modulus=E)
-        self._measure_solver = XPBDSolver(self._measure_model, substeps=1, iterations=1)
+        self._measure_solver = XPBDSolver(self._measure_model, substeps=1, iterations=1,
+                                          peaks_block_dim=cfg.peaks_block_dim)
         if cfg.rest_at_plant:
             # rest shape = the plant's state, reset every iteration: no gravity (the plant's state carries it)
             self.model = with_own_rest_shape(predictor_scene.build(device=device, gravity=False).with_material(
