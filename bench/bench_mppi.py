@@ -343,8 +343,8 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
     reps = int(reps or (30 if is_cuda else 3))
     settings = accuracy_settings(predictor)
     if peaks_block_dim:
-        settings.update(peaks_block_dim=int(peaks_block_dim),
-                        source=f"{settings['source']} with {peaks_block_dim} lanes per world for the peaks")  # fmt: skip
+        note = f"with {peaks_block_dim} lanes per world for the peaks"
+        settings.update(peaks_block_dim=int(peaks_block_dim), source=f"{settings['source']} {note}")
     have_mppi = True
     try:
         import control.mppi  # noqa: F401

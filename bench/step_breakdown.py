@@ -85,8 +85,8 @@ def breakdown(scene_name: str, M: int, device: str, horizon: int, dt: float, col
     A = np.array([[1.0, s, s * i] for s, i in SETTINGS]) * horizon
     (a, b, c), *_ = np.linalg.lstsq(A, np.array([times[k] for k in SETTINGS]), rcond=None)
     colours = len(model.tet_colour_offsets) - 1
-    return {"scene": scene_name, "M": M, "colours": colours, "times": times, "peaks": t_peaks, "peaks_by_dim": peaks_by_dim, "a": a, "b": b, "c": c,
-            "per_phase": c / (colours + int(np.isfinite(model.support_height)))}  # fmt: skip
+    return {"scene": scene_name, "M": M, "colours": colours, "times": times, "peaks": t_peaks, "a": a, "b": b, "c": c,
+            "peaks_by_dim": peaks_by_dim, "per_phase": c / (colours + int(np.isfinite(model.support_height)))}  # fmt: skip
 
 
 def main() -> None:
