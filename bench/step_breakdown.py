@@ -85,8 +85,9 @@ def breakdown(scene_name: str, M: int, device: str, horizon: int, dt: float, col
     A = np.array([[1.0, s, s * i] for s, i in SETTINGS]) * horizon
     (a, b, c), *_ = np.linalg.lstsq(A, np.array([times[k] for k in SETTINGS]), rcond=None)
     colours = len(model.tet_colour_offsets) - 1
+    per_phase = c / (colours + int(np.isfinite(model.support_height)))
     return {"scene": scene_name, "M": M, "colours": colours, "times": times, "peaks": t_peaks, "a": a, "b": b, "c": c,
-            "peaks_by_dim": peaks_by_dim, "per_phase": c / (colours + int(np.isfinite(model.support_height)))}  # fmt: skip
+            "peaks_by_dim": peaks_by_dim, "per_phase": per_phase}  # fmt: skip
 
 
 def main() -> None:
