@@ -215,7 +215,8 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
                          iterations=settings["iterations"], dt=settings["dt"], use_cuda_graph=graph,
                          colouring=scene.colouring, max_colour_size=scene.max_colour_size,
                          colour_cap_auto=False,  # the label's cap (bench_scene resolved '/auto' already)
-                         peaks_block_dim=settings.get("peaks_block_dim"))  # fmt: skip
+                         peaks_block_dim=settings.get("peaks_block_dim"),
+                         peaks_in_step=not settings.get("peaks_apart", False))  # fmt: skip
     probe = scene.build(device="cpu")
     mppi = MPPI(scene, bench_task(scene, probe), cfg, device=device)
     configure(mppi.solver, schedule)
@@ -330,10 +331,12 @@ def _failed(scene, mode, device, schedule, M, settings, err: BaseException) -> R
 # ---------------------------------------------------------------------------------------------------
 def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, modes=("mppi", "sim"),
         reps=None, out: Path | None = None, quiet=False,
-        predictor: tuple[int, int] | None = None, peaks_block_dim: int | None = None) -> list[Row]:  # fmt: skip
+        predictor: tuple[int, int] | None = None, peaks_block_dim: int | None = None,
+        peaks_apart: bool = False) -> list[Row]:  # fmt: skip
     """Benchmark every (scene, mode, schedule, M); failures become rows with ``error`` set, not crashes.
     ``predictor``: (substeps, iterations) instead of the accuracy runs' (``MPPIConfig.gpu()``);
-    ``peaks_block_dim``: lanes per world of the rollouts' safety peaks (``MPPIConfig.peaks_block_dim``)."""
+    ``peaks_apart``: the rollouts' safety peaks in a launch of their own per step (``MPPIConfig.peaks_in_step``
+    off), with ``peaks_block_dim`` lanes per world (``MPPIConfig.peaks_block_dim``)."""
     _memoize_colouring()
     is_cuda = wp.get_device(device).is_cuda
     rollouts = tuple(rollouts or (DEFAULT_ROLLOUTS_CUDA if is_cuda else DEFAULT_ROLLOUTS_CPU))
@@ -342,9 +345,9 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
         parse_schedule(label)  # refuse a bad label before any work
     reps = int(reps or (30 if is_cuda else 3))
     settings = accuracy_settings(predictor)
-    if peaks_block_dim:
-        note = f"with {peaks_block_dim} lanes per world for the peaks"
-        settings.update(peaks_block_dim=int(peaks_block_dim), source=f"{settings['source']} {note}")
+    if peaks_apart:
+        note = f"with the safety peaks in a launch of their own ({peaks_block_dim or 'default'} lanes per world)"
+        settings.update(peaks_apart=True, peaks_block_dim=peaks_block_dim, source=f"{settings['source']} {note}")
     have_mppi = True
     try:
         import control.mppi  # noqa: F401
@@ -477,8 +480,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--predictor", default=None, help="SUBSTEPSxITERATIONS of the predictor (default MPPIConfig.gpu()'s)"
     )
+    p.add_argument("--peaks-apart", action="store_true",
+                   help="the rollouts' safety peaks in a launch of their own per step, as before session 8")
     p.add_argument("--peaks-block-dim", type=int, default=None,
-                   help="lanes per world of the rollouts' safety peaks (default sim.peaks.default_block_dim)")
+                   help="with --peaks-apart: their lanes per world (default sim.peaks.default_block_dim)")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument(
         "--merge",
@@ -510,8 +515,10 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--predictor must be SUBSTEPSxITERATIONS, e.g. 1x2, got {a.predictor!r}")
     if a.peaks_block_dim is not None and not 1 <= a.peaks_block_dim <= 1024:
         p.error(f"--peaks-block-dim must lie in [1, 1024], got {a.peaks_block_dim}")
+    if a.peaks_block_dim is not None and not a.peaks_apart:
+        p.error("--peaks-block-dim needs --peaks-apart (in the step the peaks use the step's lanes)")
     rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out, predictor=predictor,
-               peaks_block_dim=a.peaks_block_dim)
+               peaks_block_dim=a.peaks_block_dim, peaks_apart=a.peaks_apart)
     print()
     print(describe(rows, accuracy_settings(predictor)))
     print(table(rows))

@@ -10,9 +10,11 @@
 #   3. the web app on CUDA (bench/app_cuda.py): mesh updates per second at one websocket client, iterations per
 #      second, RSS and GPU memory over the minutes left, real-time pacing then as fast as possible (issue 15)
 # Session 7 measured the rest (bench/results/h100_session7.md); bench/gpu_session.sh and bench/ident_gpu.sh rerun it.
-#   1b. the coarse liver at M = 300 (issue 15's 1.5 ms): the step breakdown with the safety peaks timed at 64..1024
-#      lanes per world (session 7: 0.25 ms of the 1.64 ms iteration at 128), and bench_mppi at 128 / 256 / 512
-# $OUT: main.log, pytest.txt, breakdown.txt, bench_mppi_peaks.txt, bench_grasp.txt, app_cuda.json.
+#   1b. the MPPI iteration on the coarse and fine liver at M = 300 / 700 / 4096 with the rollouts' safety peaks in
+#      the fused step's epilogue (session 8), then as before (a launch of their own per step: the baseline, same
+#      card); the step breakdown with the separate peaks at 64..1024 lanes (issue 15's coarse 1.5 ms)
+# $OUT: main.log, pytest.txt, bench_mppi_{in_step,apart}.{txt,json}, breakdown.txt, bench_grasp.txt, app_cuda.json.
+# GPU_MAIN_APP=0 leaves out step 3 (the app then runs alone in a call of its own, for its 10 minutes).
 # Dry run on the CPU: GPU_MAIN_DEVICE=cpu GPU_MAIN_TINY=1 OUT=/tmp/gm7 bash bench/gpu_main.sh
 set -u
 DEV=${GPU_MAIN_DEVICE:-cuda}
@@ -33,35 +35,38 @@ el() { echo $(( $(date +%s) - START )); }
 cap() { local t=$1 left=$(( END - $(el) )); echo $(( t < left ? t : left )); }  # a step's timeout, within END
 if [[ ${GPU_MAIN_TINY:-0} == 1 ]]; then
   TESTS=(tests/test_grasp.py::test_bad_settings_are_refused); GRASP=(--scenarios liver_1 --candidates 4 --repeats 1)
-  FAST_MIN=0.1; SAMPLE=(--sample-s 5); ROLL=(2); PEAKS=(1 2); PEAKS_MPPI=(1); SCHED=serial
+  FAST_MIN=0.1; SAMPLE=(--sample-s 5); ROLL=(2); PEAKS=(1 2); SCHED=serial
+  SCENES=(liver)
 else
   TESTS=(tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches
          tests/test_gpu_path.py::test_graph_capture_replays_the_step_on_cuda
          tests/test_gpu_path.py::test_fused_matches_parallel_on_cuda
          tests/test_peaks.py::test_world_peaks_replay_in_a_cuda_graph
+         tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda
+         tests/test_gpu_path.py::test_fused_dynamic_shared_matches_parallel_on_cuda
          "tests/test_session.py::test_session_logic_on_the_device_with_the_real_controller[cuda]")
-  GRASP=(--fine --repeats 2); FAST_MIN=1; SAMPLE=(); ROLL=(300); PEAKS=(64 128 256 512 1024)
-  PEAKS_MPPI=(128 256 512); SCHED=fused_shared_fast
+  GRASP=(--fine --repeats 2); FAST_MIN=1; SAMPLE=(); ROLL=(300 700 4096); PEAKS=(64 128 256 512 1024)
+  SCHED=fused_shared_fast; SCENES=(liver/auto liver-fine/auto)
 fi
 echo "=== 1. CUDA tests ($(el)s)"
 timeout --kill-after=10 "$(cap 90)" python3 -m pytest -q -p no:cacheprovider -rs "${TESTS[@]}" 2>&1 \
   | tee "$OUT/pytest.txt" | tail -n 5
-echo "=== 1b. coarse liver at M = 300: the safety peaks' lanes per world ($(el)s)"
-timeout --kill-after=10 "$(cap 60)" python3 -m bench.step_breakdown --device "$DEV" --scenes liver \
-  --rollouts "${ROLL[@]}" --max-colour-size 96 --reps 10 --peaks-block-dims "${PEAKS[@]}" 2>&1 | grep -v Warning \
-  | tee "$OUT/breakdown.txt" | tail -n 12
-for nb in "${PEAKS_MPPI[@]}"; do
-  echo "--peaks-block-dim $nb" | tee -a "$OUT/bench_mppi_peaks.txt"
-  timeout --kill-after=10 "$(cap 45)" python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto \
-    --schedules "$SCHED" --modes mppi --rollouts "${ROLL[@]}" --peaks-block-dim "$nb" 2>&1 | grep -v Warning \
-    | tee -a "$OUT/bench_mppi_peaks.txt" | grep '^| liver'
-done
+echo "=== 1b. MPPI iteration, the safety peaks in the step's epilogue against their own launch ($(el)s)"
+timeout --kill-after=10 "$(cap 150)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
+  --schedules "$SCHED" --modes mppi --rollouts "${ROLL[@]}" --out "$OUT/bench_mppi_in_step.json" 2>&1 \
+  | grep -v Warning | tee "$OUT/bench_mppi_in_step.txt" | grep '^| liver'
+timeout --kill-after=10 "$(cap 90)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
+  --schedules "$SCHED" --modes mppi --rollouts "${ROLL[@]}" --peaks-apart --out "$OUT/bench_mppi_apart.json" 2>&1 \
+  | grep -v Warning | tee "$OUT/bench_mppi_apart.txt" | grep '^| liver'
+timeout --kill-after=10 "$(cap 40)" python3 -m bench.step_breakdown --device "$DEV" --scenes liver \
+  --rollouts "${ROLL[0]}" --max-colour-size 96 --reps 10 --peaks-block-dims "${PEAKS[@]}" 2>&1 | grep -v Warning \
+  | tee "$OUT/breakdown.txt" | tail -n 8
 echo "=== 2. grasp selection time ($(el)s)"
 timeout --signal=INT --kill-after=10 "$(cap 150)" python3 -m bench.bench_grasp --device "$DEV" "${GRASP[@]}" 2>&1 \
   | grep -v Warning | tee "$OUT/bench_grasp.txt" | tail -n 12
 echo "=== 3. the app on $DEV ($(el)s)"
 left=$(( END - $(el) - 20 ))
-if (( left > 60 )); then
+if (( left > 60 )) && [[ ${GPU_MAIN_APP:-1} != 0 ]]; then
   minutes=$(python3 -c "print(round(max(0.1, ($left - 40) / 60 - $FAST_MIN), 2))")
   timeout --signal=INT --kill-after=10 "$left" python3 -m bench.app_cuda --device "$DEV" --minutes "$minutes" \
     --fast-minutes "$FAST_MIN" "${SAMPLE[@]}" --out "$OUT/app_cuda.json" 2>&1 | tail -n 30

@@ -117,8 +117,11 @@ class MPPIConfig:
     rest_at_plant: bool = setting(True, help="every iteration the predictor's rest shape is the plant's current "
                                   "state, with no gravity (the plant's state carries it): the rollouts see only "
                                   "what the controls change; off: the paper's predictor on its original rest shape")
+    peaks_in_step: bool = setting(True, help="the fused schedule computes the rollouts' safety peaks at the end of "
+                                  "its step, from shared memory (off: a launch of their own after every step)")
     peaks_block_dim: int | None = setting(None, ">= 1", optional=True, help="lanes per world of the rollouts' "
-                                          "safety peaks (sim.peaks; None: sim.peaks.default_block_dim)")
+                                          "safety peaks in their own launch (sim.peaks; None: "
+                                          "sim.peaks.default_block_dim)")
     use_cuda_graph: bool | None = setting(None, kind=bool, optional=True,
                                           help="capture the iteration as a CUDA graph (None: on CUDA)")
     # fmt: on
@@ -399,8 +402,12 @@ class MPPI:
                     self._counter, self._nominal, self._last_control, plant_state.gripper_positions],
             outputs=[self._eps, self._targets, self._cost], device=dev,
         )  # fmt: skip
+        # the rollouts' safety peaks after every step, measured on the original rest shape (the fused schedule
+        # computes them in its step's epilogue)
+        peaks = (self._measure_solver.peak_lists(), self._step_strain, self._step_force) if cfg.safety else None
+        in_step = peaks if cfg.peaks_in_step else None
         for t in range(H):
-            self.solver.step(self.state, self.state, self._controls[t], cfg.dt)
+            self.solver.step(self.state, self.state, self._controls[t], cfg.dt, peaks=in_step)
             weight = w.tracking + (w.terminal if t == H - 1 else 0.0)
             wp.launch(
                 K.tracking_cost, dim=(M, P),
@@ -408,8 +415,8 @@ class MPPI:
                         self._goals_eff, self.state.positions, self._y_plant], outputs=[self._cost], device=dev,
             )  # fmt: skip
             if cfg.safety:
-                # one launch: each world's peak monitored strain and largest gripper force (sim/peaks.py)
-                self._measure_solver.world_peaks(self.state, self._step_strain, self._step_force)
+                if in_step is None:
+                    peaks[0].launch(self.state.positions, *peaks[1:])
                 wp.launch(
                     K.safety_cost, dim=M,
                     inputs=[self._strain_soft, float(task.strain_limit), float(w.strain), self._force_soft,

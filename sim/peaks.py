@@ -71,6 +71,46 @@ def weighted_corner_force(
     return -(f1 + f2 + f3) * corner_weight[0] + f1 * corner_weight[1] + f2 * corner_weight[2] + f3 * corner_weight[3]
 
 
+@wp.func
+def block_peaks(
+    w: int,
+    lane: int,
+    nb: int,
+    # Model:
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    monitored_tets: wp.array(dtype=int),
+    num_monitored: int,
+    strain_floor: float,
+    pair_tet: wp.array(dtype=int),
+    pair_corner_weight: wp.array(dtype=wp.vec4),
+    gripper_pair_offsets: wp.array(dtype=int),
+    gripper_weight: wp.array(dtype=wp.vec3),
+    num_grippers: int,
+    # Data in:
+    x: wp.array2d(dtype=wp.vec3),
+) -> wp.vec2:
+    """(peak strain, peak force N) of world ``w``, computed by the ``nb`` lanes of its block (see the module
+    docstring); every lane gets the result. All lanes must call it (it holds block reductions)."""
+    s = strain_floor
+    for j in range(lane, num_monitored, nb):
+        s = wp.max(s, tet_log_strain(w, monitored_tets[j], tets, rest_inv, x))
+    s_max = wp.tile_max(wp.tile(s))[0]
+    f_max = wp.float32(0.0)  # world_peaks starts from 0 N too
+    for g in range(num_grippers):
+        f = wp.vec3()
+        for e in range(gripper_pair_offsets[g] + lane, gripper_pair_offsets[g + 1], nb):
+            f += weighted_corner_force(w, pair_tet[e], pair_corner_weight[e], tets, rest_inv, volume,
+                                       stiffness_scale, youngs, poisson, x)  # fmt: skip
+        total = wp.tile_sum(wp.tile(f, preserve_type=True))[0] + gripper_weight[g]
+        f_max = wp.max(f_max, wp.length(total))
+    return wp.vec2(s_max, f_max)
+
+
 @wp.kernel
 def world_peaks_tiled(
     # Model:
@@ -97,22 +137,12 @@ def world_peaks_tiled(
     """Block ``w``: peak_strain[w] and peak_force[w] (see the module docstring). Every lane reaches every
     tile reduction (the gripper loop bound is uniform over the block)."""
     w, lane = wp.tid()
-    nb = wp.block_dim()
-    s = strain_floor
-    for j in range(lane, num_monitored, nb):
-        s = wp.max(s, tet_log_strain(w, monitored_tets[j], tets, rest_inv, x))
-    s_max = wp.tile_max(wp.tile(s))[0]
-    f_max = wp.float32(0.0)  # world_peaks starts from 0 N too
-    for g in range(num_grippers):
-        f = wp.vec3()
-        for e in range(gripper_pair_offsets[g] + lane, gripper_pair_offsets[g + 1], nb):
-            f += weighted_corner_force(w, pair_tet[e], pair_corner_weight[e], tets, rest_inv, volume,
-                                       stiffness_scale, youngs, poisson, x)  # fmt: skip
-        total = wp.tile_sum(wp.tile(f, preserve_type=True))[0] + gripper_weight[g]
-        f_max = wp.max(f_max, wp.length(total))
+    pk = block_peaks(w, lane, wp.block_dim(), tets, rest_inv, volume, stiffness_scale, youngs, poisson,
+                     monitored_tets, num_monitored, strain_floor, pair_tet, pair_corner_weight, gripper_pair_offsets,
+                     gripper_weight, num_grippers, x)  # fmt: skip
     if lane == 0:
-        peak_strain[w] = s_max
-        peak_force[w] = f_max
+        peak_strain[w] = pk[0]
+        peak_force[w] = pk[1]
 
 
 def grasp_pairs(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -176,18 +206,44 @@ class WorldPeaks:
         self._weight = wp.array(weight.astype(np.float32).reshape(-1, 3) if G else np.zeros((1, 3), np.float32),
                                 dtype=wp.vec3, device=dev)  # fmt: skip
 
-    def launch(self, x: wp.array, peak_strain: wp.array, peak_force: wp.array) -> None:
-        """peak_strain (W,) and peak_force (W,) N for positions ``x`` (W, N) vec3, m. No host sync."""
+    def _arguments(self, peak_strain: wp.array, peak_force: wp.array) -> dict:
         m = self.model
-        W = x.shape[0]
-        if peak_strain.shape[0] != W or peak_force.shape[0] != W:
-            raise ValueError(f"peak arrays must have {W} entries, got {peak_strain.shape} and {peak_force.shape}")
-        args = dict(
+        return dict(
             tets=m.tets, rest_inv=m.tet_rest_inv, volume=m.tet_volume, stiffness_scale=m.tet_stiffness_scale,
             youngs=m.youngs_modulus, poisson=m.poisson_ratio, monitored_tets=self._monitored,
             num_monitored=self.num_monitored, strain_floor=self.strain_floor, pair_tet=self._pair_tet,
             pair_corner_weight=self._corner_weight, gripper_pair_offsets=self._offsets, gripper_weight=self._weight,
-            num_grippers=int(m.num_grippers), x=x, peak_strain=peak_strain, peak_force=peak_force,
+            num_grippers=int(m.num_grippers), peak_strain=peak_strain, peak_force=peak_force,
         )  # fmt: skip
-        wp.launch_tiled(world_peaks_tiled, dim=[W], block_dim=self.block_dim, device=m.device,
-                        inputs=kernel_inputs(world_peaks_tiled, **args))  # fmt: skip
+
+    def launch(self, x: wp.array, peak_strain: wp.array, peak_force: wp.array) -> None:
+        """peak_strain (W,) and peak_force (W,) N for positions ``x`` (W, N) vec3, m. No host sync."""
+        W = x.shape[0]
+        if peak_strain.shape[0] != W or peak_force.shape[0] != W:
+            raise ValueError(f"peak arrays must have {W} entries, got {peak_strain.shape} and {peak_force.shape}")
+        args = self._arguments(peak_strain, peak_force)
+        wp.launch_tiled(world_peaks_tiled, dim=[W], block_dim=self.block_dim, device=self.model.device,
+                        inputs=kernel_inputs(world_peaks_tiled, x=x, **args))  # fmt: skip
+
+    def fused_arguments(self, peak_strain: wp.array, peak_force: wp.array) -> dict:
+        """The fused solver step's ``peaks_*`` arguments (``sim.solver_gpu``): the step ends by writing these peaks
+        of its positions, with the solver's lanes, from the block's shared memory where the positions are."""
+        return {"peaks_on": 1, **{f"peaks_{k}": v for k, v in self._arguments(peak_strain, peak_force).items()}}
+
+
+def no_fused_peaks(device) -> dict:
+    """The fused step's ``peaks_*`` arguments of a step without peaks (``peaks_on`` 0; one-element placeholders)."""
+    key = str(wp.get_device(device))
+    if key not in _NO_PEAKS:
+        z = lambda dtype, shape=1: wp.zeros(shape, dtype=dtype, device=device)
+        _NO_PEAKS[key] = dict(
+            peaks_on=0, peaks_tets=z(int, (1, 4)), peaks_rest_inv=z(wp.mat33), peaks_volume=z(float),
+            peaks_stiffness_scale=z(float), peaks_youngs=z(float), peaks_poisson=z(float),
+            peaks_monitored_tets=z(int), peaks_num_monitored=0, peaks_strain_floor=0.0, peaks_pair_tet=z(int),
+            peaks_pair_corner_weight=z(wp.vec4), peaks_gripper_pair_offsets=z(int, 2), peaks_gripper_weight=z(wp.vec3),
+            peaks_num_grippers=0, peaks_peak_strain=z(float), peaks_peak_force=z(float),
+        )  # fmt: skip
+    return _NO_PEAKS[key]
+
+
+_NO_PEAKS: dict[str, dict] = {}

@@ -16,6 +16,7 @@ import warp as wp
 
 from sim import kernels
 from sim.launch import kernel_inputs
+from sim.peaks import WorldPeaks
 from sim.types import Control, Model, State
 
 SOLVER_METHODS = ("gauss_seidel", "jacobi")
@@ -203,11 +204,15 @@ class XPBDSolver:
         )  # fmt: skip
 
     # ------------------------------------------------------------------ stepping
-    def step(self, state_in: State, state_out: State, control: Control | None, dt: float) -> None:
+    def step(self, state_in: State, state_out: State, control: Control | None, dt: float,
+             peaks: tuple[WorldPeaks, wp.array, wp.array] | None = None) -> None:  # fmt: skip
         """Advance every world by ``dt`` seconds; grippers move linearly to ``control.gripper_targets``.
 
-        ``state_out`` may be ``state_in`` (in-place). No host synchronisation: safe to capture in a
-        CUDA graph.
+        ``state_out`` may be ``state_in`` (in-place). ``peaks``: ``(lists, peak_strain, peak_force)`` to also write
+        the safety peaks of the new positions (as ``world_peaks``, with the lists of ``peak_lists()`` of a solver of
+        a model with the same nodes and tets) into ``peak_strain`` (W,) and ``peak_force`` (W,) N; the fused
+        schedule computes them at the end of its step (no launch of their own). No host synchronisation: safe to
+        capture in a CUDA graph.
         """
         m = self.model
         W = state_in.num_worlds
@@ -226,9 +231,11 @@ class XPBDSolver:
             serial = kernels.step_worlds_serial
             wp.launch(serial, dim=W, inputs=kernel_inputs(serial, **args), device=m.device)
         elif self.schedule == "fused":
-            self._fused.launch(W, args)
+            self._fused.launch(W, args, peaks[0].fused_arguments(*peaks[1:]) if peaks else None)
         else:
             self._step_parallel(W, h, s, grip_end, x, v)
+        if peaks and self.schedule != "fused":
+            peaks[0].launch(x, *peaks[1:])
         if m.num_grippers:
             wp.copy(state_out.gripper_positions, grip_end)
 
@@ -335,11 +342,14 @@ class XPBDSolver:
         """Per world, in one launch (sim/peaks.py): ``peak_strain`` (W,) the max of ``Diagnostics.safety_strain``
         over the tets and ``peak_force`` (W,) the largest |gripper force| (N) of ``compute_diagnostics``, without
         computing the per-tet fields; ``peaks_block_dim`` lanes per world. No host synchronisation (capturable)."""
-        if self._peaks is None:
-            from sim.peaks import WorldPeaks
+        self.peak_lists().launch(state.positions, peak_strain, peak_force)
 
+    def peak_lists(self) -> WorldPeaks:
+        """This model's safety-peak lists (``sim.peaks.WorldPeaks``, built on first use), for ``world_peaks`` and
+        for ``step(..., peaks=...)`` of a solver whose model has the same nodes and tets."""
+        if self._peaks is None:
             self._peaks = WorldPeaks(self.model, self.peaks_block_dim)
-        self._peaks.launch(state.positions, peak_strain, peak_force)
+        return self._peaks
 
 
 def with_own_rest_shape(model: Model) -> Model:

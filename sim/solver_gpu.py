@@ -30,6 +30,7 @@ import warp as wp
 
 from sim.elements import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet, world_lame
 from sim.launch import kernel_inputs
+from sim.peaks import block_peaks, no_fused_peaks
 
 wp.set_module_options({"enable_backward": False})
 
@@ -163,6 +164,43 @@ def fused_control_step(
         block_sync()
 
 
+@wp.func
+def fused_step_peaks(
+    w: int,
+    lane: int,
+    nb: int,
+    peaks_on: int,
+    tets: wp.array2d(dtype=int),
+    rest_inv: wp.array(dtype=wp.mat33),
+    volume: wp.array(dtype=float),
+    stiffness_scale: wp.array(dtype=float),
+    youngs: wp.array(dtype=float),
+    poisson: wp.array(dtype=float),
+    monitored_tets: wp.array(dtype=int),
+    num_monitored: int,
+    strain_floor: float,
+    pair_tet: wp.array(dtype=int),
+    pair_corner_weight: wp.array(dtype=wp.vec4),
+    gripper_pair_offsets: wp.array(dtype=int),
+    gripper_weight: wp.array(dtype=wp.vec3),
+    num_grippers: int,
+    x: wp.array2d(dtype=wp.vec3),
+    peak_strain: wp.array(dtype=float),
+    peak_force: wp.array(dtype=float),
+):
+    """The step's epilogue: world ``w``'s safety peaks of the positions the step ended with (``x``: shared memory in
+    the shared kernels), by the step's lanes; ``fused_control_step`` ended with a barrier, and ``peaks_on`` is
+    uniform over the block, so every lane reaches the reductions. Spares the rollout a launch per step and a
+    reload of the positions from L2."""
+    if peaks_on != 0:
+        pk = block_peaks(w, lane, nb, tets, rest_inv, volume, stiffness_scale, youngs, poisson, monitored_tets,
+                         num_monitored, strain_floor, pair_tet, pair_corner_weight, gripper_pair_offsets,
+                         gripper_weight, num_grippers, x)  # fmt: skip
+        if lane == 0:
+            peak_strain[w] = pk[0]
+            peak_force[w] = pk[1]
+
+
 def step_worlds_fused(
     # Model:
     inv_mass: wp.array(dtype=float),
@@ -198,6 +236,24 @@ def step_worlds_fused(
     v: wp.array2d(dtype=wp.vec3),
     x_prev: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
+    # Safety peaks at the step's end (sim.peaks.block_peaks, the MPPI rollouts'; peaks_on 0: none):
+    peaks_on: int,
+    peaks_tets: wp.array2d(dtype=int),
+    peaks_rest_inv: wp.array(dtype=wp.mat33),
+    peaks_volume: wp.array(dtype=float),
+    peaks_stiffness_scale: wp.array(dtype=float),
+    peaks_youngs: wp.array(dtype=float),
+    peaks_poisson: wp.array(dtype=float),
+    peaks_monitored_tets: wp.array(dtype=int),
+    peaks_num_monitored: int,
+    peaks_strain_floor: float,
+    peaks_pair_tet: wp.array(dtype=int),
+    peaks_pair_corner_weight: wp.array(dtype=wp.vec4),
+    peaks_gripper_pair_offsets: wp.array(dtype=int),
+    peaks_gripper_weight: wp.array(dtype=wp.vec3),
+    peaks_num_grippers: int,
+    peaks_peak_strain: wp.array(dtype=float),
+    peaks_peak_force: wp.array(dtype=float),
 ):
     """Block ``w`` advances world ``w`` by one control step, positions in global memory."""
     w, lane = wp.tid()
@@ -207,6 +263,12 @@ def step_worlds_fused(
         tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, x, v, x_prev, lambdas,
+    )  # fmt: skip
+    fused_step_peaks(
+        w, lane, nb, peaks_on, peaks_tets, peaks_rest_inv, peaks_volume, peaks_stiffness_scale, peaks_youngs,
+        peaks_poisson, peaks_monitored_tets, peaks_num_monitored, peaks_strain_floor, peaks_pair_tet,
+        peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, x,
+        peaks_peak_strain, peaks_peak_force,
     )  # fmt: skip
 
 
@@ -245,6 +307,24 @@ def step_worlds_fused_shared(
     v: wp.array2d(dtype=wp.vec3),
     x_prev: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
+    # Safety peaks at the step's end (sim.peaks.block_peaks, the MPPI rollouts'; peaks_on 0: none):
+    peaks_on: int,
+    peaks_tets: wp.array2d(dtype=int),
+    peaks_rest_inv: wp.array(dtype=wp.mat33),
+    peaks_volume: wp.array(dtype=float),
+    peaks_stiffness_scale: wp.array(dtype=float),
+    peaks_youngs: wp.array(dtype=float),
+    peaks_poisson: wp.array(dtype=float),
+    peaks_monitored_tets: wp.array(dtype=int),
+    peaks_num_monitored: int,
+    peaks_strain_floor: float,
+    peaks_pair_tet: wp.array(dtype=int),
+    peaks_pair_corner_weight: wp.array(dtype=wp.vec4),
+    peaks_gripper_pair_offsets: wp.array(dtype=int),
+    peaks_gripper_weight: wp.array(dtype=wp.vec3),
+    peaks_num_grippers: int,
+    peaks_peak_strain: wp.array(dtype=float),
+    peaks_peak_force: wp.array(dtype=float),
 ):
     """As ``step_worlds_fused``, with the world's positions in the block's shared memory during the
     step (loaded first, stored back last), and the multipliers too where both fit (liver: 6 + 12 kB).
@@ -273,6 +353,12 @@ def step_worlds_fused_shared(
         tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, xs, v, x_prev, lam,
+    )  # fmt: skip
+    fused_step_peaks(
+        w, lane, nb, peaks_on, peaks_tets, peaks_rest_inv, peaks_volume, peaks_stiffness_scale, peaks_youngs,
+        peaks_poisson, peaks_monitored_tets, peaks_num_monitored, peaks_strain_floor, peaks_pair_tet,
+        peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, xs,
+        peaks_peak_strain, peaks_peak_force,
     )  # fmt: skip
     for i in range(lane, num_nodes, nb):
         x[w, i] = xs[w, i]
@@ -320,6 +406,24 @@ def _dynamic_shared_py(num_bytes: int):
         v: wp.array2d(dtype=wp.vec3),
         x_prev: wp.array2d(dtype=wp.vec3),
         lambdas: wp.array2d(dtype=wp.vec2),
+        # Safety peaks at the step's end (sim.peaks.block_peaks, the MPPI rollouts'; peaks_on 0: none):
+        peaks_on: int,
+        peaks_tets: wp.array2d(dtype=int),
+        peaks_rest_inv: wp.array(dtype=wp.mat33),
+        peaks_volume: wp.array(dtype=float),
+        peaks_stiffness_scale: wp.array(dtype=float),
+        peaks_youngs: wp.array(dtype=float),
+        peaks_poisson: wp.array(dtype=float),
+        peaks_monitored_tets: wp.array(dtype=int),
+        peaks_num_monitored: int,
+        peaks_strain_floor: float,
+        peaks_pair_tet: wp.array(dtype=int),
+        peaks_pair_corner_weight: wp.array(dtype=wp.vec4),
+        peaks_gripper_pair_offsets: wp.array(dtype=int),
+        peaks_gripper_weight: wp.array(dtype=wp.vec3),
+        peaks_num_grippers: int,
+        peaks_peak_strain: wp.array(dtype=float),
+        peaks_peak_force: wp.array(dtype=float),
     ):
         w, lane = wp.tid()
         nb = wp.block_dim()
@@ -343,6 +447,12 @@ def _dynamic_shared_py(num_bytes: int):
             tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
             weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps,
             iterations, gripper_start, gripper_end, xs, v, x_prev, lam,
+        )  # fmt: skip
+        fused_step_peaks(
+            w, lane, nb, peaks_on, peaks_tets, peaks_rest_inv, peaks_volume, peaks_stiffness_scale, peaks_youngs,
+            peaks_poisson, peaks_monitored_tets, peaks_num_monitored, peaks_strain_floor, peaks_pair_tet,
+            peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, xs,
+            peaks_peak_strain, peaks_peak_force,
         )  # fmt: skip
         for i in range(lane, num_nodes, nb):
             x[w, i] = xs[w, i]
@@ -504,7 +614,9 @@ class FusedStepper:
         self.shared_bytes = shared_bytes
         self.kernel = fused_kernel(self.shared, fast_math, max_registers, shared_bytes)
 
-    def launch(self, num_worlds: int, arguments: dict) -> None:
-        """One control step of every world in one launch; ``arguments``: ``XPBDSolver.step_arguments``."""
+    def launch(self, num_worlds: int, arguments: dict, peaks: dict | None = None) -> None:
+        """One control step of every world in one launch; ``arguments``: ``XPBDSolver.step_arguments``; ``peaks``:
+        ``sim.peaks.WorldPeaks.fused_arguments`` to end the step with the safety peaks, or None."""
+        peaks = peaks or no_fused_peaks(self.model.device)
         wp.launch_tiled(self.kernel, dim=[num_worlds], block_dim=self.block_dim, device=self.model.device,
-                        inputs=kernel_inputs(self.kernel, **arguments))  # fmt: skip
+                        inputs=kernel_inputs(self.kernel, **arguments, **peaks))  # fmt: skip

@@ -190,3 +190,55 @@ def test_world_peaks_replay_in_a_cuda_graph():
     wp.capture_launch(cap.graph)
     np.testing.assert_array_equal(s.numpy(), s_ref)
     np.testing.assert_array_equal(f.numpy(), f_ref)
+
+
+def _stepped_with_peaks(model, schedule: str, device: str, **fused):
+    """Three control steps of WORLDS worlds with the rollout's peaks asked of the step; the peaks it wrote after
+    the last step, and those world_peaks measures of that state (one separate launch)."""
+    solver = XPBDSolver(model, substeps=2, iterations=2, schedule=schedule, **fused)
+    measure = XPBDSolver(model, substeps=1, iterations=1, peaks_block_dim=fused.get("fused_block_dim"))
+    state, ctl = make_state(model, WORLDS), make_control(model, WORLDS)
+    s = wp.full(WORLDS, 123.0, dtype=float, device=device)  # every entry must be written
+    f = wp.full(WORLDS, 123.0, dtype=float, device=device)
+    g0 = ctl.gripper_targets.numpy()
+    push = np.array([0.003, -0.0015, 0.001], np.float32)
+    for k in range(1, 4):
+        ctl.gripper_targets.assign(g0 + push * k * np.arange(1, WORLDS + 1, dtype=np.float32)[:, None, None])
+        solver.step(state, state, ctl, 0.05, peaks=(measure.peak_lists(), s, f))
+    s_ref = wp.zeros(WORLDS, dtype=float, device=device)
+    f_ref = wp.zeros(WORLDS, dtype=float, device=device)
+    measure.world_peaks(state, s_ref, f_ref)
+    return (s.numpy(), f.numpy()), (s_ref.numpy(), f_ref.numpy())
+
+
+@pytest.mark.parametrize("shared", ["global", "shared", "dynamic"])
+def test_fused_step_epilogue_writes_the_world_peaks_on_cpu_fibers(shared, cpu_blocks):
+    """The fused step's peaks (computed by its lanes at the end of the step, from shared memory where the positions
+    are) are world_peaks of the state the step left, for every memory variant; the serial schedule's fallback too."""
+    from sim.solver_gpu import shared_bytes_needed
+
+    model = make_scene("liver").build("cpu").with_material(youngs_modulus=np.array([4e3, 8e3, 16e3]))
+    fused = {"fused_block_dim": 8, "fused_shared": shared != "global",
+             "fused_shared_bytes": shared_bytes_needed(model) if shared == "dynamic" else None}  # fmt: skip
+    (s, f), (s_ref, f_ref) = _stepped_with_peaks(model, "fused", "cpu", **fused)
+    assert len(set(np.round(s_ref, 6))) == WORLDS and np.all(f_ref > 0.0)  # distinct deformations, forces
+    # the same code, lanes and reduction order: bit for bit
+    np.testing.assert_array_equal(s, s_ref)
+    np.testing.assert_array_equal(f, f_ref)
+    (s, f), (s_ref, f_ref) = _stepped_with_peaks(model, "serial", "cpu")
+    np.testing.assert_array_equal(s, s_ref)
+    np.testing.assert_array_equal(f, f_ref)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("scene", ["liver", "liver-fine"])
+def test_fused_step_epilogue_writes_the_world_peaks_on_cuda(scene):
+    from sim.solver_gpu import fits_shared, shared_bytes_needed
+
+    model = make_scene(scene).build("cuda")
+    fused = {"fused_block_dim": 128, "fused_shared": True, "fused_fast_math": True,
+             "fused_shared_bytes": None if fits_shared(model) else shared_bytes_needed(model)}  # fmt: skip
+    (s, f), (s_ref, f_ref) = _stepped_with_peaks(model, "fused", "cuda", **fused)
+    assert len(set(np.round(s_ref, 6))) == WORLDS and np.all(f_ref > 0.0)
+    np.testing.assert_allclose(s, s_ref, rtol=1e-5, atol=1e-6)  # fast math in the step's kernel, not in world_peaks
+    np.testing.assert_allclose(f, f_ref, rtol=1e-4, atol=1e-4 * f_ref.max())
