@@ -223,18 +223,23 @@ class XPBDSolver:
         if not (x.is_contiguous and s.lambdas.is_contiguous):
             raise ValueError("XPBDSolver.step needs contiguous state arrays (the tet projection indexes them flat)")
         grip_end = control.gripper_targets if control is not None else state_out.gripper_positions
+        h = dt / self.substeps
+        if self.schedule == "fused":
+            # the kernel reads the grippers' start from the state and writes their end there last: no copies
+            args = self.step_arguments(h, s, grip_end, x, v)
+            args.update(gripper_start=state_out.gripper_positions, gripper_out=state_out.gripper_positions,
+                        num_grippers_out=int(m.num_grippers))  # fmt: skip
+            self._fused.launch(W, args, peaks[0].fused_arguments(*peaks[1:]) if peaks else None)
+            return
         if m.num_grippers:
             wp.copy(s.gripper_start, state_out.gripper_positions)
-        h = dt / self.substeps
         args = self.step_arguments(h, s, grip_end, x, v)
         if self.schedule == "serial":
             serial = kernels.step_worlds_serial
             wp.launch(serial, dim=W, inputs=kernel_inputs(serial, **args), device=m.device)
-        elif self.schedule == "fused":
-            self._fused.launch(W, args, peaks[0].fused_arguments(*peaks[1:]) if peaks else None)
         else:
             self._step_parallel(W, h, s, grip_end, x, v)
-        if peaks and self.schedule != "fused":
+        if peaks:
             peaks[0].launch(x, *peaks[1:])
         if m.num_grippers:
             wp.copy(state_out.gripper_positions, grip_end)

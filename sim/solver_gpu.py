@@ -254,6 +254,9 @@ def step_worlds_fused(
     peaks_num_grippers: int,
     peaks_peak_strain: wp.array(dtype=float),
     peaks_peak_force: wp.array(dtype=float),
+    # The grippers' new positions (gripper_end), written last; 0 grippers: none (XPBDSolver.step's copy, in-kernel):
+    gripper_out: wp.array2d(dtype=wp.vec3),
+    num_grippers_out: int,
 ):
     """Block ``w`` advances world ``w`` by one control step, positions in global memory."""
     w, lane = wp.tid()
@@ -270,6 +273,8 @@ def step_worlds_fused(
         peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, x,
         peaks_peak_strain, peaks_peak_force,
     )  # fmt: skip
+    for k in range(lane, num_grippers_out, nb):  # after the last barrier: every lane is done with gripper_start
+        gripper_out[w, k] = gripper_end[w, k]
 
 
 def step_worlds_fused_shared(
@@ -325,6 +330,9 @@ def step_worlds_fused_shared(
     peaks_num_grippers: int,
     peaks_peak_strain: wp.array(dtype=float),
     peaks_peak_force: wp.array(dtype=float),
+    # The grippers' new positions (gripper_end), written last; 0 grippers: none (XPBDSolver.step's copy, in-kernel):
+    gripper_out: wp.array2d(dtype=wp.vec3),
+    num_grippers_out: int,
 ):
     """As ``step_worlds_fused``, with the world's positions in the block's shared memory during the
     step (loaded first, stored back last), and the multipliers too where both fit (liver: 6 + 12 kB).
@@ -360,6 +368,8 @@ def step_worlds_fused_shared(
         peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, xs,
         peaks_peak_strain, peaks_peak_force,
     )  # fmt: skip
+    for k in range(lane, num_grippers_out, nb):  # after the last barrier: every lane is done with gripper_start
+        gripper_out[w, k] = gripper_end[w, k]
     for i in range(lane, num_nodes, nb):
         x[w, i] = xs[w, i]
 
@@ -424,6 +434,9 @@ def _dynamic_shared_py(num_bytes: int):
         peaks_num_grippers: int,
         peaks_peak_strain: wp.array(dtype=float),
         peaks_peak_force: wp.array(dtype=float),
+        # The grippers' new positions (gripper_end), written last; 0 grippers: none:
+        gripper_out: wp.array2d(dtype=wp.vec3),
+        num_grippers_out: int,
     ):
         w, lane = wp.tid()
         nb = wp.block_dim()
@@ -454,6 +467,8 @@ def _dynamic_shared_py(num_bytes: int):
             peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, xs,
             peaks_peak_strain, peaks_peak_force,
         )  # fmt: skip
+        for k in range(lane, num_grippers_out, nb):
+            gripper_out[w, k] = gripper_end[w, k]
         for i in range(lane, num_nodes, nb):
             x[w, i] = xs[w, i]
 
