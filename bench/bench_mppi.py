@@ -480,10 +480,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--predictor", default=None, help="SUBSTEPSxITERATIONS of the predictor (default MPPIConfig.gpu()'s)"
     )
-    p.add_argument("--peaks-apart", action="store_true",
-                   help="the rollouts' safety peaks in a launch of their own per step, as before session 8")
-    p.add_argument("--peaks-block-dim", type=int, default=None,
-                   help="with --peaks-apart: their lanes per world (default sim.peaks.default_block_dim)")
+    p.add_argument(
+        "--peaks-apart",
+        action="store_true",
+        help="the rollouts' safety peaks in a launch of their own per step, as before session 8",
+    )
+    p.add_argument(
+        "--peaks-block-dim",
+        type=int,
+        default=None,
+        help="with --peaks-apart: their lanes per world (default sim.peaks.default_block_dim)",
+    )
     p.add_argument("--out", type=Path, default=None)
     p.add_argument(
         "--merge",
@@ -517,8 +524,18 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--peaks-block-dim must lie in [1, 1024], got {a.peaks_block_dim}")
     if a.peaks_block_dim is not None and not a.peaks_apart:
         p.error("--peaks-block-dim needs --peaks-apart (in the step the peaks use the step's lanes)")
-    rows = run(a.scenes, a.rollouts, a.device, a.schedules, a.modes, a.reps, a.out, predictor=predictor,
-               peaks_block_dim=a.peaks_block_dim, peaks_apart=a.peaks_apart)
+    rows = run(
+        a.scenes,
+        a.rollouts,
+        a.device,
+        a.schedules,
+        a.modes,
+        a.reps,
+        a.out,
+        predictor=predictor,
+        peaks_block_dim=a.peaks_block_dim,
+        peaks_apart=a.peaks_apart,
+    )
     print()
     print(describe(rows, accuracy_settings(predictor)))
     print(table(rows))

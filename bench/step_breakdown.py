@@ -101,8 +101,13 @@ def main() -> None:
     p.add_argument("--colouring", default="dsatur", help="the predictor's colouring (sim.mesh.COLOURINGS)")
     p.add_argument("--max-colour-size", type=int, default=64, help="the predictor's largest colour (0: no cap)")
     p.add_argument("--reps", type=int, default=20)
-    p.add_argument("--peaks-block-dims", nargs="+", type=int, default=[],
-                   help="also time the horizon's safety peaks at these lanes per world (a second table)")
+    p.add_argument(
+        "--peaks-block-dims",
+        nargs="+",
+        type=int,
+        default=[],
+        help="also time the horizon's safety peaks at these lanes per world (a second table)",
+    )
     a = p.parse_args()
     head = [f"{s}x{i} ms" for s, i in SETTINGS]
     print(f"device {wp.get_device(a.device).name}, horizon {a.horizon}, colouring {a.colouring} (largest colour "

@@ -179,8 +179,9 @@ class MPPI:
         # on it (and the drift correction's plant strain); the plant's own model gives the safety filter its
         # strain and force, and the tet order of the task's point_tet
         self._measure_model = predictor_scene.build(device=device, gravity=cfg.gravity).with_material(youngs_modulus=E)
-        self._measure_solver = XPBDSolver(self._measure_model, substeps=1, iterations=1,
-                                          peaks_block_dim=cfg.peaks_block_dim)
+        self._measure_solver = XPBDSolver(
+            self._measure_model, substeps=1, iterations=1, peaks_block_dim=cfg.peaks_block_dim
+        )
         if cfg.rest_at_plant:
             # rest shape = the plant's state, reset every iteration: no gravity (the plant's state carries it)
             self.model = with_own_rest_shape(predictor_scene.build(device=device, gravity=False).with_material(
