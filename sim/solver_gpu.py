@@ -18,8 +18,9 @@ the step (``step_worlds_fused_shared``). The barrier is
 CPU block has one lane and the kernel is the serial kernel.
 
 Launch: ``wp.launch_tiled(step_worlds_fused, dim=[W], block_dim=B)``; ``w, lane = wp.tid()``.
-The per-iteration critical path is the chain of barrier phases (substeps x (3 + iterations x
-(colours + contact))), each about one dependent tet projection per lane: the projections, not the
+The per-iteration critical path is the chain of barrier phases (substeps x (1 + iterations x
+(colours + contact)) + 1 per control step: the node phases need no barrier among themselves, since node i
+has one lane in all of them), each about one dependent tet projection per lane: the projections, not the
 barriers, set its length (the measurements are in bench/gpu_notes.md).
 """
 
@@ -91,6 +92,7 @@ def fused_control_step(
     grasp_node: wp.array(dtype=int),
     grasp_gripper: wp.array(dtype=int),
     grasp_offset: wp.array(dtype=wp.vec3),
+    node_grasp: wp.array(dtype=int),
     tets: wp.array2d(dtype=int),
     tet_colour_offsets: wp.array(dtype=int),
     rest_inv: wp.array(dtype=wp.mat33),
@@ -126,17 +128,19 @@ def fused_control_step(
     bounds of the barrier loops are uniform over the block)."""
     num_nodes = x.shape[1]
     num_tets = tets.shape[0]
-    num_grasp = grasp_node.shape[0]
     num_colours = tet_colour_offsets.shape[0] - 1  # attach_colour_offsets has as many colours
     inv_h2 = 1.0 / (h * h)
     mu_w, lam_w = world_lame(w, youngs, poisson)
     for sub in range(substeps):
+        blend = float(sub + 1) / float(substeps)
+        # node i's lane predicts it and, if grasped, places it (the last grasp of the node, as the serial kernel's
+        # placement in grasp order leaves it): no barrier between the two
         for i in range(lane, num_nodes, nb):
             predict_node(w, i, inv_mass, damping, gravity, h, x, v, x_prev)
-        block_sync()  # place_grasped_node overwrites x of nodes another lane just predicted
-        blend = float(sub + 1) / float(substeps)
-        for k in range(lane, num_grasp, nb):
-            place_grasped_node(w, k, grasp_node, grasp_gripper, grasp_offset, gripper_start, gripper_end, blend, x)
+            k = node_grasp[i]
+            if k >= 0:
+                place_grasped_node(w, k, grasp_node, grasp_gripper, grasp_offset, gripper_start, gripper_end, blend,
+                                   x)  # fmt: skip
         for t in range(lane, num_tets, nb):
             lambdas[w, t] = wp.vec2()
         block_sync()
@@ -161,7 +165,8 @@ def fused_control_step(
                 block_sync()
         for i in range(lane, num_nodes, nb):
             v[w, i] = (x[w, i] - x_prev[w, i]) / h
-        block_sync()
+        # the next substep's predict of node i is by the same lane: no barrier until the step's end
+    block_sync()
 
 
 @wp.func
@@ -209,6 +214,7 @@ def step_worlds_fused(
     grasp_node: wp.array(dtype=int),
     grasp_gripper: wp.array(dtype=int),
     grasp_offset: wp.array(dtype=wp.vec3),
+    node_grasp: wp.array(dtype=int),
     tets: wp.array2d(dtype=int),
     tet_colour_offsets: wp.array(dtype=int),
     rest_inv: wp.array(dtype=wp.mat33),
@@ -262,7 +268,7 @@ def step_worlds_fused(
     w, lane = wp.tid()
     nb = wp.block_dim()
     fused_control_step(
-        w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, tets,
+        w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, node_grasp, tets,
         tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, x, v, x_prev, lambdas,
@@ -285,6 +291,7 @@ def step_worlds_fused_shared(
     grasp_node: wp.array(dtype=int),
     grasp_gripper: wp.array(dtype=int),
     grasp_offset: wp.array(dtype=wp.vec3),
+    node_grasp: wp.array(dtype=int),
     tets: wp.array2d(dtype=int),
     tet_colour_offsets: wp.array(dtype=int),
     rest_inv: wp.array(dtype=wp.mat33),
@@ -357,7 +364,7 @@ def step_worlds_fused_shared(
         xs[w, i] = x[w, i]
     block_sync()
     fused_control_step(
-        w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, tets,
+        w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, node_grasp, tets,
         tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, xs, v, x_prev, lam,
@@ -389,6 +396,7 @@ def _dynamic_shared_py(num_bytes: int):
         grasp_node: wp.array(dtype=int),
         grasp_gripper: wp.array(dtype=int),
         grasp_offset: wp.array(dtype=wp.vec3),
+        node_grasp: wp.array(dtype=int),
         tets: wp.array2d(dtype=int),
         tet_colour_offsets: wp.array(dtype=int),
         rest_inv: wp.array(dtype=wp.mat33),
@@ -456,7 +464,7 @@ def _dynamic_shared_py(num_bytes: int):
             xs[w, i] = x[w, i]
         block_sync()
         fused_control_step(
-            w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, tets,
+            w, lane, nb, inv_mass, damping, gravity, grasp_node, grasp_gripper, grasp_offset, node_grasp, tets,
             tet_colour_offsets, rest_inv, volume, stiffness_scale, youngs, poisson, nodes_a, weights_a, nodes_b,
             weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps,
             iterations, gripper_start, gripper_end, xs, v, x_prev, lam,
@@ -585,6 +593,15 @@ def choose_colour_cap(plan: dict[int, tuple[int, int]], num_worlds: int) -> int:
     return min(plan, key=lambda c: (-(-int(num_worlds) // resident_worlds(plan[c][1])) * plan[c][0], c))
 
 
+def node_grasp_map(model) -> np.ndarray:
+    """(N,) int32: the grasp k that places node i (the last of its grasps, as the serial kernel's placement in grasp
+    order leaves it), -1 for a free node."""
+    node_grasp = np.full(model.num_nodes, -1, np.int32)
+    for k, node in enumerate(np.asarray(model.grasp_node_np, int)):
+        node_grasp[node] = k
+    return node_grasp
+
+
 class FusedStepper:
     """The fused schedule's kernel and launch settings for one model (built by ``XPBDSolver.set_schedule``).
 
@@ -628,10 +645,12 @@ class FusedStepper:
         self.shared = bool(shared)
         self.shared_bytes = shared_bytes
         self.kernel = fused_kernel(self.shared, fast_math, max_registers, shared_bytes)
+        self.node_grasp = wp.array(node_grasp_map(model), dtype=int, device=model.device)
 
     def launch(self, num_worlds: int, arguments: dict, peaks: dict | None = None) -> None:
         """One control step of every world in one launch; ``arguments``: ``XPBDSolver.step_arguments``; ``peaks``:
         ``sim.peaks.WorldPeaks.fused_arguments`` to end the step with the safety peaks, or None."""
         peaks = peaks or no_fused_peaks(self.model.device)
+        inputs = kernel_inputs(self.kernel, **arguments, **peaks, node_grasp=self.node_grasp)
         wp.launch_tiled(self.kernel, dim=[num_worlds], block_dim=self.block_dim, device=self.model.device,
-                        inputs=kernel_inputs(self.kernel, **arguments, **peaks))  # fmt: skip
+                        inputs=inputs)  # fmt: skip
