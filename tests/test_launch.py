@@ -1,5 +1,6 @@
 """Launch arguments by name (sim/launch.py): every whole-control-step kernel (serial and each fused variant) takes
-exactly ``XPBDSolver.step_arguments``, with the same names and types, and the fused kernels hand them to
+``XPBDSolver.step_arguments``, with the same names and types (the fused ones also their own ``FUSED_ONLY``), and the
+fused kernels hand them to
 ``fused_control_step`` in its own order. Checked on the CPU: the fused kernels run only on CUDA, so a drift in their
 30-argument lists would otherwise show only on a GPU."""
 
@@ -12,6 +13,7 @@ import pytest
 
 from sim import kernels, solver_gpu
 from sim.launch import kernel_inputs, kernel_params
+from sim.peaks import no_fused_peaks
 from sim.scenes import make_scene
 from sim.solver import XPBDSolver
 
@@ -29,6 +31,11 @@ def _types(kernel) -> dict:
             for a in kernel.adj.args}  # fmt: skip
 
 
+# the fused kernels' own parameters: the node -> grasp map (node i's lane places it), the safety peaks of their
+# epilogue (sim.peaks) and the grippers' end positions they write last
+FUSED_ONLY = {"node_grasp", *no_fused_peaks("cpu"), "gripper_out", "num_grippers_out"}
+
+
 def test_every_step_kernel_takes_the_step_arguments_by_the_same_names_and_types():
     scene = make_scene("patch")
     model = scene.build(device="cpu")
@@ -37,10 +44,16 @@ def test_every_step_kernel_takes_the_step_arguments_by_the_same_names_and_types(
     args = solver.step_arguments(0.01, s, s.gripper_start, s.x_prev, s.x_prev)
     serial = kernels.step_worlds_serial
     assert set(kernel_params(serial)) == set(args)
+    fused_args = {**args, **no_fused_peaks("cpu"), "node_grasp": 0, "gripper_out": 0, "num_grippers_out": 0}
+    first = None
     for name, kernel in _fused_kernels().items():
-        assert kernel_params(kernel) == kernel_params(serial), name
-        assert _types(kernel) == _types(serial), name
-        assert len(kernel_inputs(kernel, **args)) == len(args)
+        params = kernel_params(kernel)
+        assert [p for p in params if p not in FUSED_ONLY] == kernel_params(serial), name
+        assert set(params) - set(kernel_params(serial)) == FUSED_ONLY, name
+        types = _types(kernel)
+        assert {k: v for k, v in types.items() if k not in FUSED_ONLY} == _types(serial), name
+        assert types == (first := first or types), name  # every variant the same signature
+        assert len(kernel_inputs(kernel, **fused_args)) == len(fused_args)
 
 
 def test_fused_kernels_pass_their_parameters_to_the_step_in_order():
@@ -48,7 +61,11 @@ def test_fused_kernels_pass_their_parameters_to_the_step_in_order():
     arguments must be the kernel's own parameter names in the function's order (the shared-memory variants pass
     their views ``xs`` / ``lam`` for ``x`` / ``lambdas``), so a swap of two same-typed arguments fails here."""
     step = list(solver_gpu.fused_control_step.input_types)
-    assert step[:3] == ["w", "lane", "nb"] and step[3:] == kernel_params(kernels.step_worlds_serial)
+    serial = kernel_params(kernels.step_worlds_serial)
+    assert step[:3] == ["w", "lane", "nb"] and [p for p in step[3:] if p != "node_grasp"] == serial
+    assert step.index("node_grasp") == step.index("grasp_offset") + 1
+    fused = kernel_params(solver_gpu.step_worlds_fused)
+    assert step[3:] == [p for p in fused if p in set(step)]  # the kernels' parameters in the function's order
     views = {"xs": "x", "lam": "lambdas"}
     calls = [node for node in ast.walk(ast.parse(inspect.getsource(solver_gpu)))
              if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "fused_control_step"]  # fmt: skip
