@@ -45,24 +45,24 @@ else
          tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda
          tests/test_gpu_path.py::test_fused_dynamic_shared_matches_parallel_on_cuda
          "tests/test_session.py::test_session_logic_on_the_device_with_the_real_controller[cuda]")
-  GRASP=(--fine --repeats 1); FAST_MIN=1; SAMPLE=(); ROLL=(300 700 4096); PEAKS=(64 128 256 512 1024)
+  GRASP=(--fine --repeats 1); FAST_MIN=${GPU_MAIN_FAST_MIN:-0.5}; SAMPLE=(); ROLL=(300 700 4096); PEAKS=(64 128 256 512 1024)
   SCHED=fused_shared_fast; SCENES=(liver/auto liver-fine/auto)
 fi
 echo "=== 1. CUDA tests ($(el)s)"
-timeout --kill-after=10 "$(cap 90)" python3 -m pytest -q -p no:cacheprovider -rs "${TESTS[@]}" 2>&1 \
+timeout --kill-after=10 "$(cap 60)" python3 -m pytest -q -p no:cacheprovider -rs "${TESTS[@]}" 2>&1 \
   | tee "$OUT/pytest.txt" | tail -n 5
 echo "=== 1b. MPPI iteration, the safety peaks in the step's epilogue against their own launch ($(el)s)"
-timeout --kill-after=10 "$(cap 120)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
+timeout --kill-after=10 "$(cap 100)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
   --schedules "$SCHED" --modes mppi --rollouts "${ROLL[@]}" --out "$OUT/bench_mppi_in_step.json" 2>&1 \
   | grep -v Warning | tee "$OUT/bench_mppi_in_step.txt" | grep '^| liver'
-timeout --kill-after=10 "$(cap 60)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
+timeout --kill-after=10 "$(cap 45)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
   --schedules "$SCHED" --modes mppi --rollouts "${ROLL[0]}" --peaks-apart --out "$OUT/bench_mppi_apart.json" 2>&1 \
   | grep -v Warning | tee "$OUT/bench_mppi_apart.txt" | grep '^| liver'
 [[ ${GPU_MAIN_BREAKDOWN:-0} == 1 ]] && timeout --kill-after=10 "$(cap 40)" python3 -m bench.step_breakdown --device "$DEV" --scenes liver \
   --rollouts "${ROLL[0]}" --max-colour-size 96 --reps 10 --peaks-block-dims "${PEAKS[@]}" 2>&1 | grep -v Warning \
   | tee "$OUT/breakdown.txt" | tail -n 8
 echo "=== 2. grasp selection time ($(el)s)"
-timeout --signal=INT --kill-after=10 "$(cap 120)" python3 -m bench.bench_grasp --device "$DEV" "${GRASP[@]}" 2>&1 \
+timeout --signal=INT --kill-after=10 "$(cap 100)" python3 -m bench.bench_grasp --device "$DEV" "${GRASP[@]}" 2>&1 \
   | grep -v Warning | tee "$OUT/bench_grasp.txt" | tail -n 12
 echo "=== 3. the app on $DEV ($(el)s)"
 left=$(( END - $(el) - 20 ))
