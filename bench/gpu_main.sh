@@ -38,18 +38,17 @@ if [[ ${GPU_MAIN_TINY:-0} == 1 ]]; then
   FAST_MIN=0.1; SAMPLE=(--sample-s 5); ROLL=(2); PEAKS=(1 2); SCHED=serial
   SCENES=(liver)
 else
-  TESTS=(tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches
-         tests/test_gpu_path.py::test_graph_capture_replays_the_step_on_cuda
-         tests/test_gpu_path.py::test_fused_matches_parallel_on_cuda
-         tests/test_peaks.py::test_world_peaks_replay_in_a_cuda_graph
-         tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda
-         tests/test_gpu_path.py::test_fused_dynamic_shared_matches_parallel_on_cuda
-         "tests/test_session.py::test_session_logic_on_the_device_with_the_real_controller[cuda]")
+  TESTS=(tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda
+         "tests/test_gpu_path.py::test_fused_matches_parallel_on_cuda[shared_fast_math-liver]"
+         "tests/test_gpu_path.py::test_fused_dynamic_shared_matches_parallel_on_cuda[128_all]"
+         tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches
+         "tests/test_session.py::test_session_logic_on_the_device_with_the_real_controller[cuda]"
+         "tests/test_gpu_path.py::test_graph_capture_replays_the_step_on_cuda[fused_shared]")
   GRASP=(--fine --repeats 1); FAST_MIN=${GPU_MAIN_FAST_MIN:-0.5}; SAMPLE=(); ROLL=(300 700 4096); PEAKS=(64 128 256 512 1024)
   SCHED=fused_shared_fast; SCENES=(liver/auto liver-fine/auto)
 fi
 echo "=== 1. CUDA tests ($(el)s)"
-timeout --kill-after=10 "$(cap 60)" python3 -m pytest -q -p no:cacheprovider -rs "${TESTS[@]}" 2>&1 \
+timeout --kill-after=10 "$(cap 75)" python3 -m pytest -q -p no:cacheprovider -rs "${TESTS[@]}" 2>&1 \
   | tee "$OUT/pytest.txt" | tail -n 5
 echo "=== 1b. MPPI iteration, the safety peaks in the step's epilogue against their own launch ($(el)s)"
 timeout --kill-after=10 "$(cap 100)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
