@@ -32,7 +32,6 @@ import numpy as np
 import warp as wp
 
 from sim.elements import deformation_gradient, elastic_corner_forces, max_log_stretch, polar_rotation, tet_lame
-from sim.launch import kernel_inputs
 
 wp.set_module_options({"enable_backward": False})
 
@@ -71,78 +70,59 @@ def weighted_corner_force(
     return -(f1 + f2 + f3) * corner_weight[0] + f1 * corner_weight[1] + f2 * corner_weight[2] + f3 * corner_weight[3]
 
 
+@wp.struct
+class PeakInputs:
+    """What the per-world peaks read (one struct, so that the fused step's kernels take it as one parameter):
+    the measuring model's tets, rest shape and material, the monitored tets, the (gripper, tet) pairs and their
+    corner weights (``grasp_pairs``), each gripper's carried weight, and the outputs. ``on`` 0: nothing is
+    computed (the fused step without peaks)."""
+
+    on: int
+    tets: wp.array2d(dtype=int)
+    rest_inv: wp.array(dtype=wp.mat33)
+    volume: wp.array(dtype=float)
+    stiffness_scale: wp.array(dtype=float)
+    youngs: wp.array(dtype=float)
+    poisson: wp.array(dtype=float)
+    monitored_tets: wp.array(dtype=int)
+    num_monitored: int
+    strain_floor: float
+    pair_tet: wp.array(dtype=int)
+    pair_corner_weight: wp.array(dtype=wp.vec4)
+    gripper_pair_offsets: wp.array(dtype=int)
+    gripper_weight: wp.array(dtype=wp.vec3)
+    num_grippers: int
+    peak_strain: wp.array(dtype=float)
+    peak_force: wp.array(dtype=float)
+
+
 @wp.func
-def block_peaks(
-    w: int,
-    lane: int,
-    nb: int,
-    # Model:
-    tets: wp.array2d(dtype=int),
-    rest_inv: wp.array(dtype=wp.mat33),
-    volume: wp.array(dtype=float),
-    stiffness_scale: wp.array(dtype=float),
-    youngs: wp.array(dtype=float),
-    poisson: wp.array(dtype=float),
-    monitored_tets: wp.array(dtype=int),
-    num_monitored: int,
-    strain_floor: float,
-    pair_tet: wp.array(dtype=int),
-    pair_corner_weight: wp.array(dtype=wp.vec4),
-    gripper_pair_offsets: wp.array(dtype=int),
-    gripper_weight: wp.array(dtype=wp.vec3),
-    num_grippers: int,
-    # Data in:
-    x: wp.array2d(dtype=wp.vec3),
-) -> wp.vec2:
-    """(peak strain, peak force N) of world ``w``, computed by the ``nb`` lanes of its block (see the module
-    docstring); every lane gets the result. All lanes must call it (it holds block reductions)."""
-    s = strain_floor
-    for j in range(lane, num_monitored, nb):
-        s = wp.max(s, tet_log_strain(w, monitored_tets[j], tets, rest_inv, x))
+def block_peaks(w: int, lane: int, nb: int, p: PeakInputs, x: wp.array2d(dtype=wp.vec3)):
+    """Write peak_strain[w] and peak_force[w] (N) of positions ``x`` (see the module docstring), computed by the
+    ``nb`` lanes of world ``w``'s block. All lanes must call it (it holds block reductions), with ``p.on`` != 0."""
+    s = p.strain_floor
+    for j in range(lane, p.num_monitored, nb):
+        s = wp.max(s, tet_log_strain(w, p.monitored_tets[j], p.tets, p.rest_inv, x))
     s_max = wp.tile_max(wp.tile(s))[0]
     f_max = wp.float32(0.0)  # world_peaks starts from 0 N too
-    for g in range(num_grippers):
+    for g in range(p.num_grippers):
         f = wp.vec3()
-        for e in range(gripper_pair_offsets[g] + lane, gripper_pair_offsets[g + 1], nb):
-            f += weighted_corner_force(w, pair_tet[e], pair_corner_weight[e], tets, rest_inv, volume,
-                                       stiffness_scale, youngs, poisson, x)  # fmt: skip
-        total = wp.tile_sum(wp.tile(f, preserve_type=True))[0] + gripper_weight[g]
+        for e in range(p.gripper_pair_offsets[g] + lane, p.gripper_pair_offsets[g + 1], nb):
+            f += weighted_corner_force(w, p.pair_tet[e], p.pair_corner_weight[e], p.tets, p.rest_inv, p.volume,
+                                       p.stiffness_scale, p.youngs, p.poisson, x)  # fmt: skip
+        total = wp.tile_sum(wp.tile(f, preserve_type=True))[0] + p.gripper_weight[g]
         f_max = wp.max(f_max, wp.length(total))
-    return wp.vec2(s_max, f_max)
+    if lane == 0:
+        p.peak_strain[w] = s_max
+        p.peak_force[w] = f_max
 
 
 @wp.kernel
-def world_peaks_tiled(
-    # Model:
-    tets: wp.array2d(dtype=int),
-    rest_inv: wp.array(dtype=wp.mat33),
-    volume: wp.array(dtype=float),
-    stiffness_scale: wp.array(dtype=float),
-    youngs: wp.array(dtype=float),
-    poisson: wp.array(dtype=float),
-    monitored_tets: wp.array(dtype=int),
-    num_monitored: int,
-    strain_floor: float,
-    pair_tet: wp.array(dtype=int),
-    pair_corner_weight: wp.array(dtype=wp.vec4),
-    gripper_pair_offsets: wp.array(dtype=int),
-    gripper_weight: wp.array(dtype=wp.vec3),
-    num_grippers: int,
-    # Data in:
-    x: wp.array2d(dtype=wp.vec3),
-    # Data out:
-    peak_strain: wp.array(dtype=float),
-    peak_force: wp.array(dtype=float),
-):
+def world_peaks_tiled(p: PeakInputs, x: wp.array2d(dtype=wp.vec3)):
     """Block ``w``: peak_strain[w] and peak_force[w] (see the module docstring). Every lane reaches every
     tile reduction (the gripper loop bound is uniform over the block)."""
     w, lane = wp.tid()
-    pk = block_peaks(w, lane, wp.block_dim(), tets, rest_inv, volume, stiffness_scale, youngs, poisson,
-                     monitored_tets, num_monitored, strain_floor, pair_tet, pair_corner_weight, gripper_pair_offsets,
-                     gripper_weight, num_grippers, x)  # fmt: skip
-    if lane == 0:
-        peak_strain[w] = pk[0]
-        peak_force[w] = pk[1]
+    block_peaks(w, lane, wp.block_dim(), p, x)
 
 
 def grasp_pairs(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -205,45 +185,50 @@ class WorldPeaks:
         self._offsets = wp.array(offsets, dtype=int, device=dev)
         self._weight = wp.array(weight.astype(np.float32).reshape(-1, 3) if G else np.zeros((1, 3), np.float32),
                                 dtype=wp.vec3, device=dev)  # fmt: skip
+        self._inputs: dict[tuple[int, int], PeakInputs] = {}
 
-    def _arguments(self, peak_strain: wp.array, peak_force: wp.array) -> dict:
-        m = self.model
-        return dict(
-            tets=m.tets, rest_inv=m.tet_rest_inv, volume=m.tet_volume, stiffness_scale=m.tet_stiffness_scale,
-            youngs=m.youngs_modulus, poisson=m.poisson_ratio, monitored_tets=self._monitored,
-            num_monitored=self.num_monitored, strain_floor=self.strain_floor, pair_tet=self._pair_tet,
-            pair_corner_weight=self._corner_weight, gripper_pair_offsets=self._offsets, gripper_weight=self._weight,
-            num_grippers=int(m.num_grippers), peak_strain=peak_strain, peak_force=peak_force,
-        )  # fmt: skip
+    def inputs(self, peak_strain: wp.array, peak_force: wp.array) -> PeakInputs:
+        """The kernels' ``PeakInputs`` writing into ``peak_strain`` (W,) and ``peak_force`` (W,) N (kept per pair of
+        output arrays: a launch or a graph capture then reuses one struct)."""
+        key = (peak_strain.ptr, peak_force.ptr)
+        if key not in self._inputs:
+            m = self.model
+            p = PeakInputs()
+            p.on = 1
+            p.tets, p.rest_inv, p.volume = m.tets, m.tet_rest_inv, m.tet_volume
+            p.stiffness_scale, p.youngs, p.poisson = m.tet_stiffness_scale, m.youngs_modulus, m.poisson_ratio
+            p.monitored_tets, p.num_monitored, p.strain_floor = self._monitored, self.num_monitored, self.strain_floor
+            p.pair_tet, p.pair_corner_weight = self._pair_tet, self._corner_weight
+            p.gripper_pair_offsets, p.gripper_weight = self._offsets, self._weight
+            p.num_grippers = int(m.num_grippers)
+            p.peak_strain, p.peak_force = peak_strain, peak_force
+            self._inputs[key] = p
+        return self._inputs[key]
 
     def launch(self, x: wp.array, peak_strain: wp.array, peak_force: wp.array) -> None:
         """peak_strain (W,) and peak_force (W,) N for positions ``x`` (W, N) vec3, m. No host sync."""
         W = x.shape[0]
         if peak_strain.shape[0] != W or peak_force.shape[0] != W:
             raise ValueError(f"peak arrays must have {W} entries, got {peak_strain.shape} and {peak_force.shape}")
-        args = self._arguments(peak_strain, peak_force)
         wp.launch_tiled(world_peaks_tiled, dim=[W], block_dim=self.block_dim, device=self.model.device,
-                        inputs=kernel_inputs(world_peaks_tiled, x=x, **args))  # fmt: skip
-
-    def fused_arguments(self, peak_strain: wp.array, peak_force: wp.array) -> dict:
-        """The fused solver step's ``peaks_*`` arguments (``sim.solver_gpu``): the step ends by writing these peaks
-        of its positions, with the solver's lanes, from the block's shared memory where the positions are."""
-        return {"peaks_on": 1, **{f"peaks_{k}": v for k, v in self._arguments(peak_strain, peak_force).items()}}
+                        inputs=[self.inputs(peak_strain, peak_force), x])  # fmt: skip
 
 
-def no_fused_peaks(device) -> dict:
-    """The fused step's ``peaks_*`` arguments of a step without peaks (``peaks_on`` 0; one-element placeholders)."""
+def no_peaks(device) -> PeakInputs:
+    """``PeakInputs`` of a fused step without peaks (``on`` 0; one-element placeholder arrays)."""
     key = str(wp.get_device(device))
     if key not in _NO_PEAKS:
+        p = PeakInputs()
+        p.on = 0
         z = lambda dtype, shape=1: wp.zeros(shape, dtype=dtype, device=device)
-        _NO_PEAKS[key] = dict(
-            peaks_on=0, peaks_tets=z(int, (1, 4)), peaks_rest_inv=z(wp.mat33), peaks_volume=z(float),
-            peaks_stiffness_scale=z(float), peaks_youngs=z(float), peaks_poisson=z(float),
-            peaks_monitored_tets=z(int), peaks_num_monitored=0, peaks_strain_floor=0.0, peaks_pair_tet=z(int),
-            peaks_pair_corner_weight=z(wp.vec4), peaks_gripper_pair_offsets=z(int, 2), peaks_gripper_weight=z(wp.vec3),
-            peaks_num_grippers=0, peaks_peak_strain=z(float), peaks_peak_force=z(float),
-        )  # fmt: skip
+        p.tets, p.rest_inv, p.volume = z(int, (1, 4)), z(wp.mat33), z(float)
+        p.stiffness_scale, p.youngs, p.poisson = z(float), z(float), z(float)
+        p.monitored_tets, p.num_monitored, p.strain_floor = z(int), 0, 0.0
+        p.pair_tet, p.pair_corner_weight, p.gripper_pair_offsets = z(int), z(wp.vec4), z(int, 2)
+        p.gripper_weight, p.num_grippers = z(wp.vec3), 0
+        p.peak_strain, p.peak_force = z(float), z(float)
+        _NO_PEAKS[key] = p
     return _NO_PEAKS[key]
 
 
-_NO_PEAKS: dict[str, dict] = {}
+_NO_PEAKS: dict[str, PeakInputs] = {}

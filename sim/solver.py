@@ -229,7 +229,7 @@ class XPBDSolver:
             args = self.step_arguments(h, s, grip_end, x, v)
             args.update(gripper_start=state_out.gripper_positions, gripper_out=state_out.gripper_positions,
                         num_grippers_out=int(m.num_grippers))  # fmt: skip
-            self._fused.launch(W, args, peaks[0].fused_arguments(*peaks[1:]) if peaks else None)
+            self._fused.launch(W, args, peaks[0].inputs(*peaks[1:]) if peaks else None)
             return
         if m.num_grippers:
             wp.copy(s.gripper_start, state_out.gripper_positions)

@@ -31,7 +31,7 @@ import warp as wp
 
 from sim.elements import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet, world_lame
 from sim.launch import kernel_inputs
-from sim.peaks import block_peaks, no_fused_peaks
+from sim.peaks import PeakInputs, block_peaks, no_peaks
 
 wp.set_module_options({"enable_backward": False})
 
@@ -169,43 +169,6 @@ def fused_control_step(
     block_sync()
 
 
-@wp.func
-def fused_step_peaks(
-    w: int,
-    lane: int,
-    nb: int,
-    peaks_on: int,
-    tets: wp.array2d(dtype=int),
-    rest_inv: wp.array(dtype=wp.mat33),
-    volume: wp.array(dtype=float),
-    stiffness_scale: wp.array(dtype=float),
-    youngs: wp.array(dtype=float),
-    poisson: wp.array(dtype=float),
-    monitored_tets: wp.array(dtype=int),
-    num_monitored: int,
-    strain_floor: float,
-    pair_tet: wp.array(dtype=int),
-    pair_corner_weight: wp.array(dtype=wp.vec4),
-    gripper_pair_offsets: wp.array(dtype=int),
-    gripper_weight: wp.array(dtype=wp.vec3),
-    num_grippers: int,
-    x: wp.array2d(dtype=wp.vec3),
-    peak_strain: wp.array(dtype=float),
-    peak_force: wp.array(dtype=float),
-):
-    """The step's epilogue: world ``w``'s safety peaks of the positions the step ended with (``x``: shared memory in
-    the shared kernels), by the step's lanes; ``fused_control_step`` ended with a barrier, and ``peaks_on`` is
-    uniform over the block, so every lane reaches the reductions. Spares the rollout a launch per step and a
-    reload of the positions from L2."""
-    if peaks_on != 0:
-        pk = block_peaks(w, lane, nb, tets, rest_inv, volume, stiffness_scale, youngs, poisson, monitored_tets,
-                         num_monitored, strain_floor, pair_tet, pair_corner_weight, gripper_pair_offsets,
-                         gripper_weight, num_grippers, x)  # fmt: skip
-        if lane == 0:
-            peak_strain[w] = pk[0]
-            peak_force[w] = pk[1]
-
-
 def step_worlds_fused(
     # Model:
     inv_mass: wp.array(dtype=float),
@@ -242,24 +205,8 @@ def step_worlds_fused(
     v: wp.array2d(dtype=wp.vec3),
     x_prev: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
-    # Safety peaks at the step's end (sim.peaks.block_peaks, the MPPI rollouts'; peaks_on 0: none):
-    peaks_on: int,
-    peaks_tets: wp.array2d(dtype=int),
-    peaks_rest_inv: wp.array(dtype=wp.mat33),
-    peaks_volume: wp.array(dtype=float),
-    peaks_stiffness_scale: wp.array(dtype=float),
-    peaks_youngs: wp.array(dtype=float),
-    peaks_poisson: wp.array(dtype=float),
-    peaks_monitored_tets: wp.array(dtype=int),
-    peaks_num_monitored: int,
-    peaks_strain_floor: float,
-    peaks_pair_tet: wp.array(dtype=int),
-    peaks_pair_corner_weight: wp.array(dtype=wp.vec4),
-    peaks_gripper_pair_offsets: wp.array(dtype=int),
-    peaks_gripper_weight: wp.array(dtype=wp.vec3),
-    peaks_num_grippers: int,
-    peaks_peak_strain: wp.array(dtype=float),
-    peaks_peak_force: wp.array(dtype=float),
+    # Safety peaks at the step's end (sim.peaks.PeakInputs: the MPPI rollouts'; peaks.on 0: none):
+    peaks: PeakInputs,
     # The grippers' new positions (gripper_end), written last; 0 grippers: none (XPBDSolver.step's copy, in-kernel):
     gripper_out: wp.array2d(dtype=wp.vec3),
     num_grippers_out: int,
@@ -273,12 +220,8 @@ def step_worlds_fused(
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, x, v, x_prev, lambdas,
     )  # fmt: skip
-    fused_step_peaks(
-        w, lane, nb, peaks_on, peaks_tets, peaks_rest_inv, peaks_volume, peaks_stiffness_scale, peaks_youngs,
-        peaks_poisson, peaks_monitored_tets, peaks_num_monitored, peaks_strain_floor, peaks_pair_tet,
-        peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, x,
-        peaks_peak_strain, peaks_peak_force,
-    )  # fmt: skip
+    if peaks.on != 0:  # uniform over the block; fused_control_step ended with a barrier
+        block_peaks(w, lane, nb, peaks, x)
     for k in range(lane, num_grippers_out, nb):  # after the last barrier: every lane is done with gripper_start
         gripper_out[w, k] = gripper_end[w, k]
 
@@ -319,24 +262,8 @@ def step_worlds_fused_shared(
     v: wp.array2d(dtype=wp.vec3),
     x_prev: wp.array2d(dtype=wp.vec3),
     lambdas: wp.array2d(dtype=wp.vec2),
-    # Safety peaks at the step's end (sim.peaks.block_peaks, the MPPI rollouts'; peaks_on 0: none):
-    peaks_on: int,
-    peaks_tets: wp.array2d(dtype=int),
-    peaks_rest_inv: wp.array(dtype=wp.mat33),
-    peaks_volume: wp.array(dtype=float),
-    peaks_stiffness_scale: wp.array(dtype=float),
-    peaks_youngs: wp.array(dtype=float),
-    peaks_poisson: wp.array(dtype=float),
-    peaks_monitored_tets: wp.array(dtype=int),
-    peaks_num_monitored: int,
-    peaks_strain_floor: float,
-    peaks_pair_tet: wp.array(dtype=int),
-    peaks_pair_corner_weight: wp.array(dtype=wp.vec4),
-    peaks_gripper_pair_offsets: wp.array(dtype=int),
-    peaks_gripper_weight: wp.array(dtype=wp.vec3),
-    peaks_num_grippers: int,
-    peaks_peak_strain: wp.array(dtype=float),
-    peaks_peak_force: wp.array(dtype=float),
+    # Safety peaks at the step's end (sim.peaks.PeakInputs: the MPPI rollouts'; peaks.on 0: none):
+    peaks: PeakInputs,
     # The grippers' new positions (gripper_end), written last; 0 grippers: none (XPBDSolver.step's copy, in-kernel):
     gripper_out: wp.array2d(dtype=wp.vec3),
     num_grippers_out: int,
@@ -369,12 +296,8 @@ def step_worlds_fused_shared(
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, xs, v, x_prev, lam,
     )  # fmt: skip
-    fused_step_peaks(
-        w, lane, nb, peaks_on, peaks_tets, peaks_rest_inv, peaks_volume, peaks_stiffness_scale, peaks_youngs,
-        peaks_poisson, peaks_monitored_tets, peaks_num_monitored, peaks_strain_floor, peaks_pair_tet,
-        peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, xs,
-        peaks_peak_strain, peaks_peak_force,
-    )  # fmt: skip
+    if peaks.on != 0:  # uniform over the block; fused_control_step ended with a barrier
+        block_peaks(w, lane, nb, peaks, xs)
     for k in range(lane, num_grippers_out, nb):  # after the last barrier: every lane is done with gripper_start
         gripper_out[w, k] = gripper_end[w, k]
     for i in range(lane, num_nodes, nb):
@@ -424,24 +347,8 @@ def _dynamic_shared_py(num_bytes: int):
         v: wp.array2d(dtype=wp.vec3),
         x_prev: wp.array2d(dtype=wp.vec3),
         lambdas: wp.array2d(dtype=wp.vec2),
-        # Safety peaks at the step's end (sim.peaks.block_peaks, the MPPI rollouts'; peaks_on 0: none):
-        peaks_on: int,
-        peaks_tets: wp.array2d(dtype=int),
-        peaks_rest_inv: wp.array(dtype=wp.mat33),
-        peaks_volume: wp.array(dtype=float),
-        peaks_stiffness_scale: wp.array(dtype=float),
-        peaks_youngs: wp.array(dtype=float),
-        peaks_poisson: wp.array(dtype=float),
-        peaks_monitored_tets: wp.array(dtype=int),
-        peaks_num_monitored: int,
-        peaks_strain_floor: float,
-        peaks_pair_tet: wp.array(dtype=int),
-        peaks_pair_corner_weight: wp.array(dtype=wp.vec4),
-        peaks_gripper_pair_offsets: wp.array(dtype=int),
-        peaks_gripper_weight: wp.array(dtype=wp.vec3),
-        peaks_num_grippers: int,
-        peaks_peak_strain: wp.array(dtype=float),
-        peaks_peak_force: wp.array(dtype=float),
+        # Safety peaks at the step's end (sim.peaks.PeakInputs: the MPPI rollouts'; peaks.on 0: none):
+        peaks: PeakInputs,
         # The grippers' new positions (gripper_end), written last; 0 grippers: none:
         gripper_out: wp.array2d(dtype=wp.vec3),
         num_grippers_out: int,
@@ -469,12 +376,8 @@ def _dynamic_shared_py(num_bytes: int):
             weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps,
             iterations, gripper_start, gripper_end, xs, v, x_prev, lam,
         )  # fmt: skip
-        fused_step_peaks(
-            w, lane, nb, peaks_on, peaks_tets, peaks_rest_inv, peaks_volume, peaks_stiffness_scale, peaks_youngs,
-            peaks_poisson, peaks_monitored_tets, peaks_num_monitored, peaks_strain_floor, peaks_pair_tet,
-            peaks_pair_corner_weight, peaks_gripper_pair_offsets, peaks_gripper_weight, peaks_num_grippers, xs,
-            peaks_peak_strain, peaks_peak_force,
-        )  # fmt: skip
+        if peaks.on != 0:  # uniform over the block; fused_control_step ended with a barrier
+            block_peaks(w, lane, nb, peaks, xs)
         for k in range(lane, num_grippers_out, nb):
             gripper_out[w, k] = gripper_end[w, k]
         for i in range(lane, num_nodes, nb):
@@ -647,10 +550,11 @@ class FusedStepper:
         self.kernel = fused_kernel(self.shared, fast_math, max_registers, shared_bytes)
         self.node_grasp = wp.array(node_grasp_map(model), dtype=int, device=model.device)
 
-    def launch(self, num_worlds: int, arguments: dict, peaks: dict | None = None) -> None:
+    def launch(self, num_worlds: int, arguments: dict, peaks: PeakInputs | None = None) -> None:
         """One control step of every world in one launch; ``arguments``: ``XPBDSolver.step_arguments``; ``peaks``:
-        ``sim.peaks.WorldPeaks.fused_arguments`` to end the step with the safety peaks, or None."""
-        peaks = peaks or no_fused_peaks(self.model.device)
-        inputs = kernel_inputs(self.kernel, **arguments, **peaks, node_grasp=self.node_grasp)
+        ``sim.peaks.WorldPeaks.inputs`` to end the step with the safety peaks (its lanes, from the block's positions:
+        no launch and no reload of the positions of their own), or None."""
+        peaks = peaks or no_peaks(self.model.device)
+        inputs = kernel_inputs(self.kernel, **arguments, peaks=peaks, node_grasp=self.node_grasp)
         wp.launch_tiled(self.kernel, dim=[num_worlds], block_dim=self.block_dim, device=self.model.device,
                         inputs=inputs)  # fmt: skip
