@@ -216,7 +216,7 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
                          colouring=scene.colouring, max_colour_size=scene.max_colour_size,
                          colour_cap_auto=False,  # the label's cap (bench_scene resolved '/auto' already)
                          peaks_block_dim=settings.get("peaks_block_dim"),
-                         peaks_in_step=not settings.get("peaks_apart", False))  # fmt: skip
+                         peaks_in_step=settings.get("peaks_in_step", MPPIConfig.peaks_in_step))  # fmt: skip
     probe = scene.build(device="cpu")
     mppi = MPPI(scene, bench_task(scene, probe), cfg, device=device)
     configure(mppi.solver, schedule)
@@ -332,11 +332,12 @@ def _failed(scene, mode, device, schedule, M, settings, err: BaseException) -> R
 def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, modes=("mppi", "sim"),
         reps=None, out: Path | None = None, quiet=False,
         predictor: tuple[int, int] | None = None, peaks_block_dim: int | None = None,
-        peaks_apart: bool = False) -> list[Row]:  # fmt: skip
+        peaks_apart: bool = False, peaks_in_step: bool = False) -> list[Row]:  # fmt: skip
     """Benchmark every (scene, mode, schedule, M); failures become rows with ``error`` set, not crashes.
     ``predictor``: (substeps, iterations) instead of the accuracy runs' (``MPPIConfig.gpu()``);
     ``peaks_apart``: the rollouts' safety peaks in a launch of their own per step (``MPPIConfig.peaks_in_step``
-    off), with ``peaks_block_dim`` lanes per world (``MPPIConfig.peaks_block_dim``)."""
+    off), with ``peaks_block_dim`` lanes per world (``MPPIConfig.peaks_block_dim``); ``peaks_in_step``: in the fused
+    step's epilogue (on); neither: the config's default."""
     _memoize_colouring()
     is_cuda = wp.get_device(device).is_cuda
     rollouts = tuple(rollouts or (DEFAULT_ROLLOUTS_CUDA if is_cuda else DEFAULT_ROLLOUTS_CPU))
@@ -345,9 +346,14 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
         parse_schedule(label)  # refuse a bad label before any work
     reps = int(reps or (30 if is_cuda else 3))
     settings = accuracy_settings(predictor)
-    if peaks_apart:
-        note = f"with the safety peaks in a launch of their own ({peaks_block_dim or 'default'} lanes per world)"
-        settings.update(peaks_apart=True, peaks_block_dim=peaks_block_dim, source=f"{settings['source']} {note}")
+    if peaks_apart or peaks_in_step:
+        note = (
+            "with the safety peaks in the fused step's epilogue"
+            if peaks_in_step
+            else f"with the safety peaks in a launch of their own ({peaks_block_dim or 'default'} lanes per world)"
+        )
+        settings.update(peaks_in_step=bool(peaks_in_step), peaks_block_dim=peaks_block_dim,
+                        source=f"{settings['source']} {note}")  # fmt: skip
     have_mppi = True
     try:
         import control.mppi  # noqa: F401
@@ -480,10 +486,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--predictor", default=None, help="SUBSTEPSxITERATIONS of the predictor (default MPPIConfig.gpu()'s)"
     )
-    p.add_argument(
+    peaks = p.add_mutually_exclusive_group()
+    peaks.add_argument(
         "--peaks-apart",
         action="store_true",
-        help="the rollouts' safety peaks in a launch of their own per step, as before session 8",
+        help="the rollouts' safety peaks in a launch of their own per step (the default until a GPU checked the other)",
+    )
+    peaks.add_argument(
+        "--peaks-in-step",
+        action="store_true",
+        help="the rollouts' safety peaks in the fused step's epilogue (MPPIConfig.peaks_in_step)",
     )
     p.add_argument(
         "--peaks-block-dim",
@@ -535,6 +547,7 @@ def main(argv: list[str] | None = None) -> int:
         predictor=predictor,
         peaks_block_dim=a.peaks_block_dim,
         peaks_apart=a.peaks_apart,
+        peaks_in_step=a.peaks_in_step,
     )
     print()
     print(describe(rows, accuracy_settings(predictor)))

@@ -52,7 +52,7 @@ timeout --kill-after=10 "$(cap 75)" python3 -m pytest -q -p no:cacheprovider -rs
   | tee "$OUT/pytest.txt" | tail -n 5
 echo "=== 1b. MPPI iteration, the safety peaks in the step's epilogue against their own launch ($(el)s)"
 timeout --kill-after=10 "$(cap 100)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
-  --schedules "$SCHED" --modes mppi --rollouts "${ROLL[@]}" --out "$OUT/bench_mppi_in_step.json" 2>&1 \
+  --schedules "$SCHED" --modes mppi --rollouts "${ROLL[@]}" --peaks-in-step --out "$OUT/bench_mppi_in_step.json" 2>&1 \
   | grep -v Warning | tee "$OUT/bench_mppi_in_step.txt" | grep '^| liver'
 timeout --kill-after=10 "$(cap 45)" python3 -m bench.bench_mppi --device "$DEV" --scenes "${SCENES[@]}" \
   --schedules "$SCHED" --modes mppi --rollouts "${ROLL[0]}" --peaks-apart --out "$OUT/bench_mppi_apart.json" 2>&1 \

@@ -117,8 +117,9 @@ class MPPIConfig:
     rest_at_plant: bool = setting(True, help="every iteration the predictor's rest shape is the plant's current "
                                   "state, with no gravity (the plant's state carries it): the rollouts see only "
                                   "what the controls change; off: the paper's predictor on its original rest shape")
-    peaks_in_step: bool = setting(True, help="the fused schedule computes the rollouts' safety peaks at the end of "
-                                  "its step, from shared memory (off: a launch of their own after every step)")
+    peaks_in_step: bool = setting(False, help="the fused schedule computes the rollouts' safety peaks at the end of "
+                                  "its step, from shared memory (off: a launch of their own after every step; off by "
+                                  "default until it has run on a GPU: tests/test_peaks.py's CUDA test)")
     peaks_block_dim: int | None = setting(None, ">= 1", optional=True, help="lanes per world of the rollouts' "
                                           "safety peaks in their own launch (sim.peaks; None: "
                                           "sim.peaks.default_block_dim)")

@@ -134,7 +134,8 @@ def test_graph_capture_replays_the_step_on_cuda(schedule):
     np.testing.assert_allclose(graphed.positions.numpy(), direct.positions.numpy(), rtol=0, atol=1e-6)
 
 
-def test_mppi_command_is_the_same_with_the_fused_schedule(cpu_blocks):
+@pytest.mark.parametrize("peaks_in_step", [False, True], ids=["peaks_apart", "peaks_in_step"])
+def test_mppi_command_is_the_same_with_the_fused_schedule(peaks_in_step, cpu_blocks):
     from control.mppi import MPPI, MPPIConfig
     from control.task import Task
 
@@ -144,7 +145,8 @@ def test_mppi_command_is_the_same_with_the_fused_schedule(cpu_blocks):
     commands = {}
     for schedule in ("serial", "fused"):
         task = Task.from_points(scene, probe, p[None], (p + np.array([0.0, 0.01, 0.0]))[None])
-        mppi = MPPI(scene, task, MPPIConfig(rollouts=4, horizon=2, seed=3), device="cpu")
+        cfg = MPPIConfig(rollouts=4, horizon=2, seed=3, peaks_in_step=peaks_in_step)
+        mppi = MPPI(scene, task, cfg, device="cpu")
         mppi.solver.set_schedule(schedule, fused_block_dim=8 if schedule == "fused" else None)
         plant = make_state(mppi.model, 1)
         commands[schedule] = [mppi.command(plant) for _ in range(2)]
