@@ -44,7 +44,7 @@ else
          tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches
          "tests/test_session.py::test_session_logic_on_the_device_with_the_real_controller[cuda]"
          "tests/test_gpu_path.py::test_graph_capture_replays_the_step_on_cuda[fused_shared]")
-  GRASP=(--fine --repeats 1); FAST_MIN=${GPU_MAIN_FAST_MIN:-0.5}; SAMPLE=(); ROLL=(300 700 4096); PEAKS=(64 128 256 512 1024)
+  GRASP=(--fine --repeats 1); FAST_MIN=${GPU_MAIN_FAST_MIN:-0.5}; SAMPLE=(); read -ra ROLL <<< "${GPU_MAIN_ROLL:-300 700 4096}"; PEAKS=(64 128 256 512 1024)
   SCHED=fused_shared_fast; SCENES=(liver/auto liver-fine/auto)
 fi
 echo "=== 1. CUDA tests ($(el)s)"
