@@ -246,3 +246,28 @@ def test_colour_cap_plan_follows_mesh_size_and_worlds():
     assert plan[64][0] > plan[128][0] > plan[256][0]  # a larger cap, fewer colours
     assert choose_colour_cap(plan, 2) == 256  # one wave either way: the fewest colours
     assert choose_colour_cap(plan, 300) == 128  # 300 > 264 resident at 256 lanes: two waves
+
+
+def test_fused_places_a_node_held_by_two_grippers_as_the_serial_kernel(cpu_blocks):
+    """Node i's lane places it (sim.solver_gpu.node_grasp_map): a node that two grippers hold ends where the serial
+    kernel's placement in grasp order leaves it (its last grasp), bit for bit, with the grippers moving apart."""
+    import dataclasses
+
+    from sim.solver_gpu import node_grasp_map
+
+    base = make_scene("triangulation").build("cpu")
+    nodes = np.append(base.grasp_node_np, base.grasp_node_np[0]).astype(np.int32)  # grasp 0's node, held again
+    grip = np.append(base.grasp_gripper_np, base.num_grippers - 1).astype(np.int32)  # by the last gripper
+    offset = np.vstack([base.grasp_offset_np, base.grasp_offset_np[:1]]).astype(np.float32)
+    model = dataclasses.replace(
+        base, grasp_node=wp.array(nodes, dtype=int), grasp_gripper=wp.array(grip, dtype=int),
+        grasp_offset=wp.array(offset, dtype=wp.vec3), grasp_node_np=nodes, grasp_gripper_np=grip,
+        grasp_offset_np=offset,
+    )  # fmt: skip
+    assert base.grasp_gripper_np[0] != base.num_grippers - 1  # the two grasps of the node are different grippers
+    assert node_grasp_map(model)[nodes[0]] == len(nodes) - 1
+    x_ref, v_ref = _run(model, "serial", "cpu")
+    x, v = _run(model, "fused", "cpu", block_dim=8, shared=True)
+    assert np.abs(x_ref - model.rest_positions_np).max() > 1e-3
+    np.testing.assert_array_equal(x, x_ref)
+    np.testing.assert_array_equal(v, v_ref)
