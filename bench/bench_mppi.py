@@ -80,9 +80,11 @@ class Row:
 
 
 # ---------------------------------------------------------------------------------------------------
-def accuracy_settings(predictor: tuple[int, int] | None = None) -> dict:
+def accuracy_settings(predictor: tuple[int, int] | None = None, peaks_apart: bool = False,
+                      peaks_in_step: bool = False, peaks_block_dim: int | None = None) -> dict:  # fmt: skip
     """Solver settings of the accuracy runs: the controller's GPU configuration (M set per row); ``predictor``:
-    (substeps, iterations) instead of its own (``--predictor``)."""
+    (substeps, iterations) instead of its own (``--predictor``); where the rollouts' safety peaks are computed
+    (``--peaks-apart`` / ``--peaks-in-step``, see ``run``)."""
     try:
         from control.mppi import MPPIConfig
 
@@ -94,6 +96,14 @@ def accuracy_settings(predictor: tuple[int, int] | None = None) -> dict:
     if predictor:
         note = f"with the predictor {predictor[0]} x {predictor[1]} (--predictor)"
         settings.update(substeps=int(predictor[0]), iterations=int(predictor[1]), source=f"{settings['source']} {note}")
+    if peaks_apart or peaks_in_step:
+        note = (
+            "with the safety peaks in the fused step's epilogue"
+            if peaks_in_step
+            else f"with the safety peaks in a launch of their own ({peaks_block_dim or 'default'} lanes per world)"
+        )
+        settings.update(peaks_in_step=bool(peaks_in_step), peaks_block_dim=peaks_block_dim,
+                        source=f"{settings['source']} {note}")  # fmt: skip
     return settings
 
 
@@ -345,15 +355,7 @@ def run(scenes=("patch", "liver"), rollouts=None, device="cpu", schedules=None, 
     for label in schedules:
         parse_schedule(label)  # refuse a bad label before any work
     reps = int(reps or (30 if is_cuda else 3))
-    settings = accuracy_settings(predictor)
-    if peaks_apart or peaks_in_step:
-        note = (
-            "with the safety peaks in the fused step's epilogue"
-            if peaks_in_step
-            else f"with the safety peaks in a launch of their own ({peaks_block_dim or 'default'} lanes per world)"
-        )
-        settings.update(peaks_in_step=bool(peaks_in_step), peaks_block_dim=peaks_block_dim,
-                        source=f"{settings['source']} {note}")  # fmt: skip
+    settings = accuracy_settings(predictor, peaks_apart, peaks_in_step, peaks_block_dim)
     have_mppi = True
     try:
         import control.mppi  # noqa: F401
@@ -550,7 +552,7 @@ def main(argv: list[str] | None = None) -> int:
         peaks_in_step=a.peaks_in_step,
     )
     print()
-    print(describe(rows, accuracy_settings(predictor)))
+    print(describe(rows, accuracy_settings(predictor, a.peaks_apart, a.peaks_in_step, a.peaks_block_dim)))
     print(table(rows))
     return 1 if any(r.error for r in rows) else 0
 
