@@ -224,16 +224,15 @@ class XPBDSolver:
             raise ValueError("XPBDSolver.step needs contiguous state arrays (the tet projection indexes them flat)")
         grip_end = control.gripper_targets if control is not None else state_out.gripper_positions
         h = dt / self.substeps
+        args = self.step_arguments(h, s, grip_end, x, v)
         if self.schedule == "fused":
             # the kernel reads the grippers' start from the state and writes their end there last: no copies
-            args = self.step_arguments(h, s, grip_end, x, v)
             args.update(gripper_start=state_out.gripper_positions, gripper_out=state_out.gripper_positions,
                         num_grippers_out=int(m.num_grippers))  # fmt: skip
             self._fused.launch(W, args, peaks[0].inputs(*peaks[1:]) if peaks else None)
             return
         if m.num_grippers:
             wp.copy(s.gripper_start, state_out.gripper_positions)
-        args = self.step_arguments(h, s, grip_end, x, v)
         if self.schedule == "serial":
             serial = kernels.step_worlds_serial
             wp.launch(serial, dim=W, inputs=kernel_inputs(serial, **args), device=m.device)
