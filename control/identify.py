@@ -10,14 +10,15 @@ What is estimated (log-parameters ``theta``, relative to the scene's nominal val
   e.g. a tumour 5-10x stiffer than the liver around it.
 
 Each control iteration the identifier replays the step the plant just took: R = 1 + n copies of the tissue
-(``control.replicas``: the copies differ in their stiffness field), all reset to the plant's state before the
-step (the state the controller's rollouts start from), are advanced through the command the plant received.
-Copy 0 holds the estimate, copy i the estimate with parameter i raised by ``fd_step``. What the copies predict
-is compared with what is observed after the step: the positions of tracked points on the tissue surface
-(``observed_nodes``, noise ``position_noise``) and the gripper reaction force (noise ``force_noise`` +
-``force_noise_rel`` x |F|). The finite differences give the Jacobian H of the observations in theta; one
-Gauss-Newton step in information form with the prior as the previous estimate is an extended Kalman filter
-update (a random walk of ``process_std`` per iteration lets it follow a tissue whose stiffness changes):
+(``control.replicas``: the copies differ in their stiffness field; probes, below, add more), all reset to the
+plant's state before the step (the state the controller's rollouts start from), are advanced through the
+command the plant received. Copy 0 holds the estimate, copy i the estimate with parameter i raised by
+``fd_step``. What the copies predict is compared with what is observed after the step: the positions of
+tracked points on the tissue surface (``observed_nodes``, noise ``position_noise``) and the gripper reaction
+force (noise ``force_noise`` + ``force_noise_rel`` x |F|). The finite differences give the Jacobian H of the
+observations in theta; one Gauss-Newton step in information form with the prior as the previous estimate is an
+extended Kalman filter update (a random walk of ``process_std`` per iteration lets it follow a tissue whose
+stiffness changes):
 
     P^-1 <- (P + Q)^-1 + H^T H,    theta <- theta + P H^T r        (r, H scaled by the noise)
 
@@ -29,6 +30,14 @@ accuracy wanted (10% in E over a 0.4-2.5x prior is ~20 particles per parameter, 
 resampling rounds, and CEM needs several batches per estimate; both cost 10-1000x the worlds for the same
 accuracy here, and their spread is a worse uncertainty estimate than the Gauss-Newton posterior of a nearly
 linear problem.
+
+Where the tissue rests on a support, one step's response is not a smooth function of the stiffness: a node at
+the contact (or a thin patch at the edge of buckling) goes one way or the other, and a change of E by 1e-6 moves
+such nodes by up to a millimetre and the gripper force by several percent (measured on patch_3, in the plant
+too). No stiffness predicts that part, and fitted as signal it made the patch's estimate wander by up to 10%
+while the grippers held still. ``probe_copies`` more copies replay the step with the estimate moved by
+``probe_step`` (1e-4: a smooth response moves by 1e-4 of its finite-difference change); the largest change they
+show in an observation is taken as model error of that observation, added in quadrature to its noise.
 
 The copies use the plant's solver settings by default: a truncated XPBD solve behaves like a softer
 material (README, "XPBD bias"), and a fit with the predictor's 2 x 2 substeps would absorb that bias into E.
@@ -139,6 +148,13 @@ class IdentifyConfig:
     fd_step: float = setting(0.15, "(0, 0.5]", section="identification",
                              help="finite-difference step in log-parameter (wide enough to step over the small "
                                   "jumps of the patch's one-step response)")
+    probe_copies: int = setting(2, "[0, 4]", section="identification",
+                                help="copies that replay the step with the estimate moved by probe_step: what such "
+                                     "an imperceptible change moves (a node at a contact or buckling bifurcation) "
+                                     "is weighted as model error (0: off)")
+    probe_step: float = setting(1e-4, "(0, 0.01]", section="identification",
+                                help="the probes' step in log-parameter (a smooth response moves by ~1e-4 of its "
+                                     "finite-difference change; a chaotic one by as much as it likes)")
     step_limit: float = setting(0.5, "> 0", section="identification",
                                 help="largest change of a log-parameter per update (a trust region)")
     factor_range: float = setting(20.0, "(1, 1000]", section="identification",
@@ -172,6 +188,12 @@ class Estimate:
     updates: int = 0
     innovation: float = float("nan")
     history: list[dict[str, float]] = field(default_factory=list)
+
+
+def _probe_offsets(copies: int, n: int) -> np.ndarray:
+    """(copies, n): the probes' moves of every log-parameter, in probe steps: +1, -1, +2, -2, ..."""
+    k = np.arange(copies)
+    return np.repeat(((k // 2 + 1) * np.where(k % 2 == 0, 1.0, -1.0))[:, None], n, axis=1)
 
 
 # ---------------------------------------------------------------------------------------------------- identifier
@@ -233,7 +255,7 @@ class Identifier:
 
         self.base = scene.build(device=device)  # the plant's physics: gravity, the scene's colouring
         self._order = model_tet_order(self.base, scene.mesh.tets)  # base model tet i = mesh tet order[i]
-        self.replicas = Replicas(self.base, 1 + n)
+        self.replicas = Replicas(self.base, 1 + n + cfg.probe_copies)
         # the default schedule: on CUDA the fused one (a few copies fit one thread block: one launch per step)
         self.solver = XPBDSolver(self.replicas.model, substeps=cfg.substeps, iterations=cfg.iterations)
         self._state = make_state(self.replicas.model, 1)
@@ -245,6 +267,7 @@ class Identifier:
         self.innovation = float("nan")
         self.history: list[dict[str, float]] = []
         self.last_prediction: dict[str, np.ndarray] = {}
+        self.last_spread: dict[str, np.ndarray] = {}  # the probes' spread at the last update (update())
 
     # ------------------------------------------------------------------ observation model
     def _observed_nodes(self) -> np.ndarray:
@@ -339,8 +362,9 @@ class Identifier:
             return self.estimate()
         cfg = self.config
         n = len(self.names)
-        thetas = np.tile(self.theta, (n + 1, 1))
-        thetas[1:] += np.eye(n) * cfg.fd_step
+        thetas = np.tile(self.theta, (self.replicas.R, 1))
+        thetas[1 : n + 1] += np.eye(n) * cfg.fd_step
+        thetas[n + 1 :] += cfg.probe_step * _probe_offsets(cfg.probe_copies, n)
         y, f = self.predict(command, thetas)
         z_y = np.asarray(observation.positions, float).reshape(-1, 3)
         z_f = np.asarray(observation.force, float).reshape(-1, 3)
@@ -348,9 +372,15 @@ class Identifier:
             raise ValueError(f"observation shapes {z_y.shape} / {z_f.shape} do not match the identifier's "
                              f"{y.shape[1:]} tracked points / {f.shape[1:]} gripper forces")  # fmt: skip
         sig_f = cfg.force_noise + cfg.force_noise_rel * np.linalg.norm(z_f, axis=1, keepdims=True)  # (G, 1)
-        pred = np.concatenate([(y / cfg.position_noise).reshape(n + 1, -1),
-                               (f / sig_f[None]).reshape(n + 1, -1)], axis=1)  # fmt: skip
-        z = np.concatenate([(z_y / cfg.position_noise).ravel(), (z_f / sig_f).ravel()])
+        # the probes' spread: the part of the one-step response that no stiffness can predict (model error)
+        spread_y = np.abs(y[n + 1 :] - y[0]).max(axis=0, initial=0.0)  # (O, 3) m
+        spread_f = np.abs(f[n + 1 :] - f[0]).max(axis=0, initial=0.0)  # (G, 3) N
+        sig_y = np.hypot(cfg.position_noise, spread_y)
+        sig_f = np.hypot(sig_f, spread_f)
+        self.last_spread = {"positions": spread_y, "force": spread_f}
+        pred = np.concatenate([(y[: n + 1] / sig_y).reshape(n + 1, -1),
+                               (f[: n + 1] / sig_f).reshape(n + 1, -1)], axis=1)  # fmt: skip
+        z = np.concatenate([(z_y / sig_y).ravel(), (z_f / sig_f).ravel()])
         r = z - pred[0]
         H = ((pred[1:] - pred[0]) / cfg.fd_step).T  # (m, n)
         self.innovation = float(np.sqrt(np.mean(r**2)))

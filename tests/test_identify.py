@@ -120,6 +120,35 @@ def test_identifies_with_half_a_millimetre_of_position_noise(patch):
     assert 0.5 < est[-1].innovation < 2.0  # the residual is the noise: the model fits
 
 
+def _push_and_hold(patch, probe_copies: int, step_mm, push: int = 8, hold: int = 12):
+    """Exact observations of a scripted move of the patch's gripper for ``push`` steps, then ``hold`` steps still,
+    from a prior 0.4 x the plant's E: the estimates / true E (push + hold,) and the probes' largest position
+    spread (m) of every update."""
+    plant = Plant(patch)
+    idf = Identifier(patch, IdentifyConfig(probe_copies=probe_copies), prior_youngs_modulus=0.4 * PATCH_E, dt=plant.dt)
+    ratio, spread = [], []
+    for k in range(push + hold):
+        cmd = plant.gripper_positions() + (np.asarray(step_mm) * 1e-3 if k < push else 0.0)
+        idf.remember(plant.state)
+        plant.step(cmd)
+        est = idf.update(cmd, idf.observe(plant.positions(), plant.diagnostics().gripper_force))
+        ratio.append(est.values["youngs_modulus"] / PATCH_E)
+        spread.append(idf.last_spread["positions"].max(initial=0.0))
+    return np.array(ratio), np.array(spread)
+
+
+def test_probes_find_where_a_step_is_chaotic_and_keep_the_estimate_through_a_hold(patch):
+    """Pushing the patch (resting on its support) toward its clamped corners brings nodes to a contact / buckling
+    bifurcation: a 1e-4 change of E then moves some by a millimetre, in the plant too. The probes see it (and see
+    nothing of the kind while pulling), and with that part weighted as model error the estimate stays within 3.5%
+    through the hold from exact observations (4.7% off without the probes, measured)."""
+    _, pull_spread = _push_and_hold(patch, 2, (-2.0, 0.5, 0.0))
+    assert pull_spread.max() < 1e-5  # smooth: 1e-4 of a finite-difference change of ~0.1 mm
+    ratio, push_spread = _push_and_hold(patch, 2, (2.0, 0.5, 0.0))
+    assert push_spread.max() > 2e-4
+    assert np.abs(ratio[8:] - 1).max() < 0.035, ratio
+
+
 def test_identifies_the_factor_of_a_stiff_inclusion(patch):
     center, radius = np.array([0.03, 0.0, 0.0]), 0.015
     plant = Plant(with_inclusion(patch, center, radius, 5.0))
