@@ -204,6 +204,7 @@ def _log(rec: dict) -> None:
 # ---------------------------------------------------------------------------------------------------- parts
 def part_estimates(a) -> list[dict]:
     names = (PATCH[:1] + LIVER[:1]) if a.quick else PATCH + LIVER
+    names = [n for n in names if not a.scenarios or n in a.scenarios]
     out = []
     for name in names:
         for prior in (0.4, 2.5):
@@ -344,6 +345,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="a dry run with the smallest sizes")
     ap.add_argument("--out", type=Path, default=HERE, help="folder of the JSON files")
     ap.add_argument("--fine", action="store_true", help="the liver scenarios on liver-fine (the CUDA default)")
+    ap.add_argument("--scenarios", nargs="+", choices=PATCH + LIVER, help="estimates: only these scenarios")
     a = ap.parse_args()
     global USE_FINE
     USE_FINE = a.fine
