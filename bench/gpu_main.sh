@@ -7,7 +7,8 @@
 #   1. the CUDA tests by node id: the grasp servo's CUDA graph against plain launches, the app's Session on the
 #      device (teleop, hand-over, retarget, reset, pacing; issue 15), the graph and fused-schedule checks (90 s)
 #   2. bench_grasp on liver-fine with the GPU defaults (the servo replayed from a CUDA graph; issue 14's budget 2 s)
-#   2b. the identification's estimates on the patch (probe copies, session 9: patch_3 from 0.4x ended 10% high)
+#   2b. the identification's estimates on the patch and liver_1 (fine) with the probe copies of session 9 (patch_3
+#      from 0.4x ended 10% high in session 7; the probes add 2 copies to the fine liver's 38 ms replay)
 #   3. the web app on CUDA (bench/app_cuda.py): mesh updates per second at one websocket client, iterations per
 #      second, RSS and GPU memory over the minutes left, real-time pacing then as fast as possible (issue 15)
 # Session 7 measured the rest (bench/results/h100_session7.md); bench/gpu_session.sh and bench/ident_gpu.sh rerun it.
@@ -15,7 +16,7 @@
 #      the fused step's epilogue (session 8), then as before (a launch of their own per step: the baseline, same
 #      card, M = 300); with GPU_MAIN_BREAKDOWN=1 the step breakdown with the separate peaks at 64..1024 lanes
 # $OUT: main.log, pytest.txt, bench_mppi_{in_step,apart}.{txt,json}, breakdown.txt, bench_grasp.txt,
-# identification_estimates_cuda.json, ident.txt, app_cuda.json.
+# identification_estimates_cuda_fine.json, ident.txt, app_cuda.json.
 # GPU_MAIN_APP=0 leaves out step 3 (the app then runs alone in a call of its own, for its 10 minutes).
 # Dry run on the CPU: GPU_MAIN_DEVICE=cpu GPU_MAIN_TINY=1 OUT=/tmp/gm7 bash bench/gpu_main.sh
 set -u
@@ -47,7 +48,7 @@ else
          "tests/test_session.py::test_session_logic_on_the_device_with_the_real_controller[cuda]"
          "tests/test_gpu_path.py::test_graph_capture_replays_the_step_on_cuda[fused_shared]")
   GRASP=(--fine --repeats 1); FAST_MIN=${GPU_MAIN_FAST_MIN:-0.5}; SAMPLE=(); read -ra ROLL <<< "${GPU_MAIN_ROLL:-300 700 4096}"; PEAKS=(64 128 256 512 1024)
-  SCHED=fused_shared_fast; SCENES=(liver/auto liver-fine/auto); IDENT=(--scenarios patch_1 patch_2 patch_3 patch_4)
+  SCHED=fused_shared_fast; SCENES=(liver/auto liver-fine/auto); IDENT=(--fine --scenarios patch_1 patch_2 patch_3 patch_4 liver_1)
 fi
 echo "=== 1. CUDA tests ($(el)s)"
 timeout --kill-after=10 "$(cap 75)" python3 -m pytest -q -p no:cacheprovider -rs "${TESTS[@]}" 2>&1 \
@@ -67,7 +68,7 @@ timeout --signal=INT --kill-after=10 "$(cap 100)" python3 -m bench.bench_grasp -
   | grep -v Warning | tee "$OUT/bench_grasp.txt" | tail -n 12
 echo "=== 2b. the patch's stiffness estimate with the probe copies (session 9) ($(el)s)"
 timeout --kill-after=10 "$(cap 60)" python3 docs/experiments/identification_experiment.py estimates --device "$DEV" \
-  "${IDENT[@]}" --out "$OUT" 2>&1 | grep -E '^patch|^wrote' | tee "$OUT/ident.txt"
+  "${IDENT[@]}" --out "$OUT" 2>&1 | grep -E "^(patch|liver)|^wrote" | tee "$OUT/ident.txt"
 echo "=== 3. the app on $DEV ($(el)s)"
 left=$(( END - $(el) - 20 ))
 if (( left > 60 )) && [[ ${GPU_MAIN_APP:-1} != 0 ]]; then

@@ -9,37 +9,39 @@ What is estimated (log-parameters ``theta``, relative to the scene's nominal val
 * ``inclusion``: a factor on the stiffness of the tets of a region at a known place (``inclusion_mask``),
   e.g. a tumour 5-10x stiffer than the liver around it.
 
-Each control iteration the identifier replays the step the plant just took: R = 1 + n copies of the tissue
-(``control.replicas``: the copies differ in their stiffness field; probes, below, add more), all reset to the
-plant's state before the step (the state the controller's rollouts start from), are advanced through the
-command the plant received. Copy 0 holds the estimate, copy i the estimate with parameter i raised by
-``fd_step``. What the copies predict is compared with what is observed after the step: the positions of
-tracked points on the tissue surface (``observed_nodes``, noise ``position_noise``) and the gripper reaction
-force (noise ``force_noise`` + ``force_noise_rel`` x |F|). The finite differences give the Jacobian H of the
-observations in theta; one Gauss-Newton step in information form with the prior as the previous estimate is an
-extended Kalman filter update (a random walk of ``process_std`` per iteration lets it follow a tissue whose
-stiffness changes):
+Each control iteration the identifier replays the step the plant just took: R = 1 + n hypotheses of the tissue
+(probes, below, add more): for E alone R worlds of the plant's model, E being per world (on CUDA one thread
+block each), otherwise R copies in one world (``control.replicas``: the copies differ in their stiffness
+field); all reset to the plant's state before the step (the state the controller's rollouts start from), are
+advanced through the command the plant received. Hypothesis 0 is the estimate, hypothesis i the estimate with
+parameter i raised by ``fd_step``. What they predict is compared with what is observed after the step: the
+positions of tracked points on the tissue surface (``observed_nodes``, noise ``position_noise``) and the
+gripper reaction force (noise ``force_noise`` + ``force_noise_rel`` x |F|). The finite differences give the
+Jacobian H of the observations in theta; one Gauss-Newton step in information form with the prior as the
+previous estimate is an extended Kalman filter update (a random walk of ``process_std`` per iteration lets it
+follow a tissue whose stiffness changes):
 
     P^-1 <- (P + Q)^-1 + H^T H,    theta <- theta + P H^T r        (r, H scaled by the noise)
 
 The posterior P gives the uncertainty. Why this and not a particle filter or CEM: the gripper force is
-proportional to E for a given deformation, so the problem is close to linear in log E and a Gauss-Newton
-step from 0.4x or 2.5x lands within a few percent in two or three iterations, with R = 1 + n worlds (2 for E
-alone, 4 for E, attachment and inclusion). A particle filter needs its particles to cover the prior at the
-accuracy wanted (10% in E over a 0.4-2.5x prior is ~20 particles per parameter, 8000 for three) or many
-resampling rounds, and CEM needs several batches per estimate; both cost 10-1000x the worlds for the same
-accuracy here, and their spread is a worse uncertainty estimate than the Gauss-Newton posterior of a nearly
-linear problem.
+proportional to E for a given deformation, so the problem is close to linear in log E and a Gauss-Newton step
+from 0.4x or 2.5x lands within a few percent in two or three iterations, with R = 1 + n hypotheses (2 for E
+alone, 4 for E, attachment and inclusion; plus the probes). A particle filter needs its particles to cover the
+prior at the accuracy wanted (10% in E over a 0.4-2.5x prior is ~20 particles per parameter, 8000 for three)
+or many resampling rounds, and CEM needs several batches per estimate; both cost 10-1000x the worlds for the
+same accuracy here, and their spread is a worse uncertainty estimate than the Gauss-Newton posterior of a
+nearly linear problem.
 
 Where the tissue rests on a support, one step's response is not a smooth function of the stiffness: a node at
-the contact (or a thin patch at the edge of buckling) goes one way or the other, and a change of E by 1e-6 moves
-such nodes by up to a millimetre and the gripper force by several percent (measured on patch_3, in the plant
-too). No stiffness predicts that part, and fitted as signal it made the patch's estimate wander by up to 10%
-while the grippers held still. ``probe_copies`` more copies replay the step with the estimate moved by
-``probe_step`` (1e-4: a smooth response moves by 1e-4 of its finite-difference change); the largest change they
-show in an observation is taken as model error of that observation, added in quadrature to its noise.
+the contact (or a thin patch at the edge of buckling) goes one way or the other, and a change of E by 1e-6
+moves such nodes by up to a millimetre and the gripper force by several percent (measured on patch_3, in the
+plant too). No stiffness predicts that part, and fitted as signal it made the patch's estimate wander by
+several percent while the grippers held still (10.3% high after 20 iterations in a CUDA run). ``probe_copies``
+more hypotheses replay the step with the estimate moved by ``probe_step`` (1e-4: a smooth response moves by
+1e-4 of its finite-difference change); the largest change they show in an observation is taken as model error
+of that observation, added in quadrature to its noise.
 
-The copies use the plant's solver settings by default: a truncated XPBD solve behaves like a softer
+The hypotheses use the plant's solver settings by default: a truncated XPBD solve behaves like a softer
 material (README, "XPBD bias"), and a fit with the predictor's 2 x 2 substeps would absorb that bias into E.
 """
 
@@ -55,7 +57,7 @@ from control.plant import PLANT_ITERATIONS, PLANT_SUBSTEPS
 from control.replicas import Replicas, copy_world, model_tet_order
 from control.settings import setting, validate
 from sim.scenes import Scene
-from sim.solver import XPBDSolver
+from sim.solver import XPBDSolver, reset_worlds
 from sim.types import Control, State, make_state
 
 PARAMETERS = ("youngs_modulus", "attachment", "inclusion")
@@ -149,7 +151,7 @@ class IdentifyConfig:
                              help="finite-difference step in log-parameter (wide enough to step over the small "
                                   "jumps of the patch's one-step response)")
     probe_copies: int = setting(2, "[0, 4]", section="identification",
-                                help="copies that replay the step with the estimate moved by probe_step: what such "
+                                help="hypotheses that replay the step with the estimate moved by probe_step: what such "
                                      "an imperceptible change moves (a node at a contact or buckling bifurcation) "
                                      "is weighted as model error (0: off)")
     probe_step: float = setting(1e-4, "(0, 0.01]", section="identification",
@@ -255,11 +257,21 @@ class Identifier:
 
         self.base = scene.build(device=device)  # the plant's physics: gravity, the scene's colouring
         self._order = model_tet_order(self.base, scene.mesh.tets)  # base model tet i = mesh tet order[i]
-        self.replicas = Replicas(self.base, 1 + n + cfg.probe_copies)
-        # the default schedule: on CUDA the fused one (a few copies fit one thread block: one launch per step)
-        self.solver = XPBDSolver(self.replicas.model, substeps=cfg.substeps, iterations=cfg.iterations)
-        self._state = make_state(self.replicas.model, 1)
-        self._control = Control(wp.zeros((1, self.replicas.model.num_grippers), dtype=wp.vec3, device=device))
+        R = 1 + n + cfg.probe_copies
+        # E alone: the hypotheses differ in E only, which is per world, so they are R worlds of the base model
+        # (on CUDA one thread block each, side by side); otherwise R copies in one world (control.replicas)
+        self.replicas = None if self.names == ["youngs_modulus"] else Replicas(self.base, R)
+        if self.replicas is None:
+            model = self.base.with_material(youngs_modulus=np.full(R, self.E0))
+            self._state = make_state(model, R)
+        else:
+            model = self.replicas.model
+            self._state = make_state(model, 1)
+        self.hypotheses = R
+        # the default schedule: on CUDA the fused one (a world or a few copies per thread block)
+        self.solver = XPBDSolver(model, substeps=cfg.substeps, iterations=cfg.iterations)
+        self._model = model
+        self._control = Control(wp.zeros(self._state.gripper_positions.shape, dtype=wp.vec3, device=device))
         self._prev = make_state(self.base, 1)
         self._has_prev = False
         self.observed_nodes = self._observed_nodes()
@@ -342,17 +354,21 @@ class Identifier:
     def predict(self, command: np.ndarray, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Replay the remembered step with the gripper ``command`` (G, 3) m for R parameter vectors ``thetas``
         (R, n): predicted tracked positions (R, O, 3) m and gripper forces (R, G, 3) N."""
-        rep = self.replicas
-        thetas = np.asarray(thetas, float).reshape(rep.R, -1)
-        rep.set_tet_scale(np.stack([self.tet_scale(t)[self._order] for t in thetas]))
-        rep.tile(self._prev, self._state)
-        G = rep.G
+        R, rep, N, G = self.hypotheses, self.replicas, self.base.num_nodes, self.base.num_grippers
+        thetas = np.asarray(thetas, float).reshape(R, -1)
         cmd = np.asarray(command, np.float32).reshape(G, 3)
-        self._control.gripper_targets.assign(np.tile(cmd, (rep.R, 1))[None])
+        if rep is None:  # E alone: tet_scale(theta) is the nominal field times exp(theta), i.e. E0 exp(theta)
+            self._model.youngs_modulus.assign((self.E0 * np.exp(thetas[:, 0])).astype(np.float32))
+            reset_worlds(self._prev, self._state)
+            self._control.gripper_targets.assign(np.tile(cmd, (R, 1, 1)))
+        else:
+            rep.set_tet_scale(np.stack([self.tet_scale(t)[self._order] for t in thetas]))
+            rep.tile(self._prev, self._state)
+            self._control.gripper_targets.assign(np.tile(cmd, (R, 1))[None])
         self.solver.step(self._state, self._state, self._control, self.dt)
-        force = self.solver.compute_diagnostics(self._state).gripper_force
-        x = self._state.positions.numpy()[0].reshape(rep.R, rep.N, 3)
-        f = force.numpy()[0, : rep.R * G].reshape(rep.R, G, 3)
+        force = self.solver.compute_diagnostics(self._state).gripper_force.numpy()
+        x = self._state.positions.numpy().reshape(R, N, 3)  # worlds or copies, hypothesis-major either way
+        f = force[:, :G] if rep is None else force[0, : R * G].reshape(R, G, 3)
         return x[:, self.observed_nodes].astype(np.float64), f.astype(np.float64)
 
     def update(self, command: np.ndarray, observation: Observation) -> Estimate:
@@ -362,7 +378,7 @@ class Identifier:
             return self.estimate()
         cfg = self.config
         n = len(self.names)
-        thetas = np.tile(self.theta, (self.replicas.R, 1))
+        thetas = np.tile(self.theta, (self.hypotheses, 1))
         thetas[1 : n + 1] += np.eye(n) * cfg.fd_step
         thetas[n + 1 :] += cfg.probe_step * _probe_offsets(cfg.probe_copies, n)
         y, f = self.predict(command, thetas)
