@@ -61,6 +61,8 @@ from sim.solver import XPBDSolver, reset_worlds
 from sim.types import Control, State, make_state
 
 PARAMETERS = ("youngs_modulus", "attachment", "inclusion")
+CHAOS_RATIO, CHAOS_FLOOR = 10.0, 1e-7  # a probe's change over the smooth one's, + m: a chaotic coordinate
+RELINEARIZE_TOL = 0.02  # log-parameter: an update that moves the estimate more is linearized again there
 OBSERVE = ("surface", "nodes")
 
 
@@ -150,6 +152,9 @@ class IdentifyConfig:
     fd_step: float = setting(0.15, "(0, 0.5]", section="identification",
                              help="finite-difference step in log-parameter (wide enough to step over the small "
                                   "jumps of the patch's one-step response)")
+    gauss_newton_iterations: int = setting(3, "[1, 10]", section="identification",
+                                           help="replays per update at most: linearized again at the new "
+                                                "estimate while it moves by more than 2% (an iterated EKF)")
     probe_copies: int = setting(2, "[0, 4]", section="identification",
                                 help="hypotheses that replay the step with the estimate moved by probe_step: what such "
                                      "an imperceptible change moves (a node at a contact or buckling bifurcation) "
@@ -373,17 +378,50 @@ class Identifier:
 
     def update(self, command: np.ndarray, observation: Observation) -> Estimate:
         """Fit the step the plant took from the remembered state under ``command`` (G, 3) m to ``observation``;
-        returns the new estimate. Without a remembered state the estimate is returned unchanged."""
+        returns the new estimate. Without a remembered state the estimate is returned unchanged.
+
+        An iterated EKF update: Gauss-Newton on the prior and this step's observations, the replay linearized
+        again at the new estimate while it moves by more than ``RELINEARIZE_TOL`` (at most
+        ``gauss_newton_iterations`` replays). One linearization lands short from above: the force grows as
+        exp(theta), so a secant step from 2.5x covers about two thirds of log 2.5, and the posterior would
+        shrink as if it had landed."""
         if not self._has_prev:
             return self.estimate()
         cfg = self.config
+        z_y = np.asarray(observation.positions, float).reshape(-1, 3)
+        z_f = np.asarray(observation.force, float).reshape(-1, 3)
+        prior = self.theta
+        P_prior_inv = np.linalg.inv(self.P + np.eye(len(prior)) * cfg.process_std**2)
+        lin = prior
+        for k in range(cfg.gauss_newton_iterations):
+            r, H = self._linearize(command, lin, z_y, z_f)
+            if k == 0:
+                self.innovation = float(np.sqrt(np.mean(r**2)))
+                self.last_prediction = dict(self._replayed)
+            P = np.linalg.inv(P_prior_inv + H.T @ H)
+            raw = P @ (H.T @ (r + H @ (lin - prior)))  # the step from the prior mean
+            theta = np.clip(prior + np.clip(raw, -cfg.step_limit, cfg.step_limit), self._lo, self._hi)
+            moved, lin = np.abs(theta - lin).max(), theta
+            if moved < RELINEARIZE_TOL:
+                break
+        # a step cut short by the trust region or the bounds leaves the rest of the way uncertain
+        self.P = P + np.diag((prior + raw - theta) ** 2)
+        self.theta = theta
+        self.updates += 1
+        self._has_prev = False
+        est = self.estimate()
+        self.history.append({**est.values, **{f"{k}_std": v for k, v in est.std.items()}})
+        return est
+
+    def _linearize(self, command: np.ndarray, theta: np.ndarray, z_y: np.ndarray, z_f: np.ndarray):
+        """The noise-scaled residual r (m,) of the observation (``z_y`` (O, 3) m, ``z_f`` (G, 3) N) at ``theta``
+        and its Jacobian H (m, n) by finite differences, from one replay of the remembered step."""
+        cfg = self.config
         n = len(self.names)
-        thetas = np.tile(self.theta, (self.hypotheses, 1))
+        thetas = np.tile(theta, (self.hypotheses, 1))
         thetas[1 : n + 1] += np.eye(n) * cfg.fd_step
         thetas[n + 1 :] += cfg.probe_step * _probe_offsets(cfg.probe_copies, n)
         y, f = self.predict(command, thetas)
-        z_y = np.asarray(observation.positions, float).reshape(-1, 3)
-        z_f = np.asarray(observation.force, float).reshape(-1, 3)
         if z_y.shape != y.shape[1:] or z_f.shape != f.shape[1:]:
             raise ValueError(f"observation shapes {z_y.shape} / {z_f.shape} do not match the identifier's "
                              f"{y.shape[1:]} tracked points / {f.shape[1:]} gripper forces")  # fmt: skip
@@ -393,27 +431,16 @@ class Identifier:
         spread_f = np.abs(f[n + 1 :] - f[0]).max(axis=0, initial=0.0)  # (G, 3) N
         sig_y = np.hypot(cfg.position_noise, spread_y)
         sig_f = np.hypot(sig_f, spread_f)
+        if cfg.probe_copies:  # moved far more than a smooth response would: its finite difference is no slope
+            scale = cfg.probe_step * ((cfg.probe_copies + 1) // 2) / cfg.fd_step
+            smooth_y = np.abs(y[1 : n + 1] - y[0]).max(axis=0) * scale
+            sig_y[spread_y > CHAOS_RATIO * smooth_y + CHAOS_FLOOR] = np.inf
         self.last_spread = {"positions": spread_y, "force": spread_f}
+        self._replayed = {"positions": y[0], "force": f[0]}
         pred = np.concatenate([(y[: n + 1] / sig_y).reshape(n + 1, -1),
                                (f[: n + 1] / sig_f).reshape(n + 1, -1)], axis=1)  # fmt: skip
         z = np.concatenate([(z_y / sig_y).ravel(), (z_f / sig_f).ravel()])
-        r = z - pred[0]
-        H = ((pred[1:] - pred[0]) / cfg.fd_step).T  # (m, n)
-        self.innovation = float(np.sqrt(np.mean(r**2)))
-        P_prior = self.P + np.eye(n) * cfg.process_std**2
-        info = np.linalg.inv(P_prior) + H.T @ H
-        self.P = np.linalg.inv(info)
-        raw = self.P @ (H.T @ r)
-        theta = np.clip(self.theta + np.clip(raw, -cfg.step_limit, cfg.step_limit), self._lo, self._hi)
-        # a step cut short by the trust region or the bounds leaves the rest of the way uncertain
-        self.P += np.diag((self.theta + raw - theta) ** 2)
-        self.theta = theta
-        self.updates += 1
-        self._has_prev = False
-        self.last_prediction = {"positions": y[0], "force": f[0]}
-        est = self.estimate()
-        self.history.append({**est.values, **{f"{k}_std": v for k, v in est.std.items()}})
-        return est
+        return z - pred[0], ((pred[1:] - pred[0]) / cfg.fd_step).T
 
     # ------------------------------------------------------------------ the predictor
     def apply(self, mppi) -> None:
