@@ -90,9 +90,10 @@ def accuracy_settings(predictor: tuple[int, int] | None = None, peaks_apart: boo
 
         cfg = MPPIConfig.gpu()
         settings = {"horizon": cfg.horizon, "substeps": cfg.substeps, "iterations": cfg.iterations, "dt": cfg.dt,
-                    "source": "control.mppi.MPPIConfig.gpu()"}  # fmt: skip
+                    "peaks_in_step": cfg.peaks_in_step, "source": "control.mppi.MPPIConfig.gpu()"}  # fmt: skip
     except ImportError:
-        settings = {"horizon": 10, "substeps": 2, "iterations": 2, "dt": 0.1, "source": "fallback (no control/)"}
+        settings = {"horizon": 10, "substeps": 2, "iterations": 2, "dt": 0.1, "peaks_in_step": False,
+                    "source": "fallback (no control/)"}  # fmt: skip
     if predictor:
         note = f"with the predictor {predictor[0]} x {predictor[1]} (--predictor)"
         settings.update(substeps=int(predictor[0]), iterations=int(predictor[1]), source=f"{settings['source']} {note}")
@@ -226,7 +227,7 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
                          colouring=scene.colouring, max_colour_size=scene.max_colour_size,
                          colour_cap_auto=False,  # the label's cap (bench_scene resolved '/auto' already)
                          peaks_block_dim=settings.get("peaks_block_dim"),
-                         peaks_in_step=settings.get("peaks_in_step", MPPIConfig.peaks_in_step))  # fmt: skip
+                         peaks_in_step=settings["peaks_in_step"])  # fmt: skip
     probe = scene.build(device="cpu")
     mppi = MPPI(scene, bench_task(scene, probe), cfg, device=device)
     configure(mppi.solver, schedule)
@@ -492,12 +493,12 @@ def main(argv: list[str] | None = None) -> int:
     peaks.add_argument(
         "--peaks-apart",
         action="store_true",
-        help="the rollouts' safety peaks in a launch of their own per step (the default until a GPU checked the other)",
+        help="the rollouts' safety peaks in a launch of their own per step (before session 9's H200 run, the default)",
     )
     peaks.add_argument(
         "--peaks-in-step",
         action="store_true",
-        help="the rollouts' safety peaks in the fused step's epilogue (MPPIConfig.peaks_in_step)",
+        help="the rollouts' safety peaks in the fused step's epilogue (MPPIConfig.gpu()'s peaks_in_step)",
     )
     p.add_argument(
         "--peaks-block-dim",

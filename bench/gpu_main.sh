@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main GPU call of a session (after the kit's stage call; run from the repository root):
-#   device call: carry [".devkit/b", ".whl", ".whl_app"] (61 MiB of the 64), timeout_s 600,
+#   device call: carry [".devkit/b", ".whl", ".whl_app"] (57 MiB with the tracked files; session 9: over 64 MiB
+#                until newton's and scikit-fem's wheels moved to .whl_newton, which only bench_newton needs), timeout_s 600,
 #                command `source .devkit/b/install.sh && bash bench/gpu_main.sh`
 # What session 7 left open on the GPU, most needed first; every step has its own timeout and all end by
 # GPU_MAIN_END_S (default 560 s after the start):

@@ -118,8 +118,8 @@ class MPPIConfig:
                                   "state, with no gravity (the plant's state carries it): the rollouts see only "
                                   "what the controls change; off: the paper's predictor on its original rest shape")
     peaks_in_step: bool = setting(False, help="the fused schedule computes the rollouts' safety peaks at the end of "
-                                  "its step, from shared memory (off: a launch of their own after every step; off by "
-                                  "default until it has run on a GPU: tests/test_peaks.py's CUDA test)")
+                                  "its step, from shared memory (off: a launch of their own after every step; on in "
+                                  "MPPIConfig.gpu(): 1-1.5% faster on an H200)")
     peaks_block_dim: int | None = setting(None, ">= 1", optional=True, help="lanes per world of the rollouts' "
                                           "safety peaks in their own launch (sim.peaks; None: "
                                           "sim.peaks.default_block_dim)")
@@ -137,9 +137,11 @@ class MPPIConfig:
         effective sample size of 0.05 M = 15 samples (measured: bench/results/h100_controller_sweep.md) and a
         predictor of 1 substep x 2 sweeps: on the fine liver 2 x 2 took 6.59 / 12.4 / 52.9 ms per iteration at
         M = 300 / 700 / 4096 on an H100 and 1 x 2 takes 4.14 / 7.63 / 31.2, with the same success on CUDA (patch
-        200/200 and 40/40, liver-fine 20/20, triangulation-fine 5/5: bench/results/h100_session7.md)."""
+        200/200 and 40/40, liver-fine 20/20, triangulation-fine 5/5: bench/results/h100_session7.md). The safety
+        peaks in the fused step's epilogue: 3.94 against 4.00 ms (fine liver) and 1.58 against 1.60 (coarse) at
+        M = 300 on an H200 (bench/results/h200_session9.md)."""
         return cls(**{"rollouts": 300, "horizon": 10, "substeps": 1, "noise_std": 0.0006, "ess_fraction": 0.05,
-                      "colour_cap_auto": True, **kw})  # fmt: skip
+                      "colour_cap_auto": True, "peaks_in_step": True, **kw})  # fmt: skip
 
     @classmethod
     def for_device(cls, device: str, **kw) -> MPPIConfig:
