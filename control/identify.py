@@ -39,7 +39,9 @@ plant too). No stiffness predicts that part, and fitted as signal it made the pa
 several percent while the grippers held still (10.3% high after 20 iterations in a CUDA run). ``probe_copies``
 more hypotheses replay the step with the estimate moved by ``probe_step`` (1e-4: a smooth response moves by
 1e-4 of its finite-difference change); the largest change they show in an observation is taken as model error
-of that observation, added in quadrature to its noise.
+of that observation, added in quadrature to its noise. A position coordinate that a probe moves more than
+``CHAOS_RATIO`` times what a smooth response would (+ ``CHAOS_FLOOR``) is left out of the fit: its finite
+difference is no slope. The update is iterated (``gauss_newton_iterations``, ``Identifier.update``).
 
 The hypotheses use the plant's solver settings by default: a truncated XPBD solve behaves like a softer
 material (README, "XPBD bias"), and a fit with the predictor's 2 x 2 substeps would absorb that bias into E.

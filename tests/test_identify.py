@@ -162,12 +162,12 @@ def test_probes_find_where_a_step_is_chaotic_and_keep_the_estimate_through_a_hol
     """Pushing the patch (resting on its support) toward its clamped corners brings nodes to a contact / buckling
     bifurcation: a 1e-4 change of E then moves some by up to a millimetre, in the plant too. The probes see it in
     most steps of the push and in almost none of a pull; with that part weighted as model error the estimate from
-    exact observations stays within 3.5% of the plant's E through the hold (3.2% measured; 3.6% without probes)."""
+    exact observations stays within 2.5% of the plant's E through the hold (1.4% measured; 2.9% without probes)."""
     _, pull_spread = _push_and_hold(patch, 2, (-2.0, 0.5, 0.0))
     assert np.median(pull_spread) < 5e-6  # smooth: ~1e-4 of a finite-difference change of ~0.1 mm
     ratio, push_spread = _push_and_hold(patch, 2, (2.0, 0.5, 0.0))
     assert np.median(push_spread) > 1e-4
-    assert np.abs(ratio[8:] - 1).max() < 0.035, ratio
+    assert np.abs(ratio[8:] - 1).max() < 0.025, ratio
 
 
 def test_identifies_the_factor_of_a_stiff_inclusion(patch):
