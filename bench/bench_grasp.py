@@ -8,7 +8,9 @@ Per scenario: one selection to warm up (Warp loads or compiles its kernel module
 ``first s``), then ``--repeats`` timed selections from the settled plant, the plant's setup excluded. Columns:
 ``sets`` grasp sets scored (the candidates, the preselected grasp, pairs for two grippers), ``setup s`` building
 the replica models, ``select s`` the whole selection (median, wall), ``cpu s`` its process CPU time (on a CPU
-shared with other jobs, wall time includes waiting), and the best set's predicted peak strain against the
+shared with other jobs, wall time includes waiting), where the selection's time goes (``coarse s``: every set with
+the cheap solver, ``refined s``: the best few again with the plant's; over both: ``models s`` building the replica
+models, ``settle+probe s``, ``servo s`` and its ``steps``), and the best set's predicted peak strain against the
 preselected grasp's. The issue's budget: at most 30 s on the 2-core CPU and 2 s on the GPU, for the liver.
 """
 
@@ -47,7 +49,8 @@ def main() -> None:
             if v is not None}  # fmt: skip
     table = Table(title=f"grasp selection on {wp.get_device(a.device).name} ({a.device})")
     for col in ("scenario", "tets", "candidates", "sets", "solver", "first s", "setup s", "select s", "cpu s",
-                "best strain", "preselected strain", "best reached"):  # fmt: skip
+                "coarse s", "refined s", "models s", "settle+probe s", "servo s", "steps", "best strain",
+                "preselected strain", "best reached"):  # fmt: skip
         table.add_column(col, justify="right")
     for name in a.scenarios:
         sc = load_scenario(name).with_overrides(device=a.device)
@@ -63,7 +66,7 @@ def main() -> None:
         sel.select()
         wp.synchronize_device(a.device)
         first = time.perf_counter() - t0
-        walls, cpus, setups = [], [], []
+        walls, cpus, setups, phases = [], [], [], []
         for _ in range(a.repeats):
             c0, t0 = time.process_time(), time.perf_counter()
             ranked = sel.select()
@@ -71,10 +74,15 @@ def main() -> None:
             walls.append(time.perf_counter() - t0)
             cpus.append(time.process_time() - c0)
             setups.append(sel.last_timing.get("setup_s", float("nan")))
+            t = sel.last_timing
+            phases.append([t["coarse_s"], t["select_s"] - t["coarse_s"], t.get("models_s", 0.0),
+                           t.get("settle_probe_s", 0.0), t.get("servo_s", 0.0), t.get("servo_steps", 0)])  # fmt: skip
         best, pre = ranked[0], next(s for s in ranked if s.preselected)
         table.add_row(name, str(scene.mesh.tets.shape[0]), str(config.candidates), str(len(ranked)),
                       f"{config.substeps} x {config.iterations}", f"{first:.2f}", f"{np.median(setups):.2f}",
-                      f"{np.median(walls):.2f}", f"{np.median(cpus):.2f}", f"{best.peak_strain:.3f}",
+                      f"{np.median(walls):.2f}", f"{np.median(cpus):.2f}",
+                      *(f"{v:.2f}" for v in np.median(phases, axis=0)[:5]), f"{np.median(phases, axis=0)[5]:.0f}",
+                      f"{best.peak_strain:.3f}",
                       f"{pre.peak_strain:.3f}", str(best.reached))  # fmt: skip
         print(f"{name}: {np.median(walls):.2f} s", flush=True)
     Console(width=200).print(table)

@@ -3,7 +3,8 @@
 # world and colour cap of the fused step, session 9's lead (128 lanes: 1.546 ms against 1.594 at the default on an
 # H200). Run from the repository root:
 #   device call: carry [".devkit/b", ".whl"], command `source .devkit/b/install.sh && bash bench/gpu_lanes.sh`
-# $OUT: coarse.txt, fine.txt and their bench_mppi.json folders. About 60 s of GPU time after the install.
+# $OUT: coarse.txt, fine.txt (and their bench_mppi.json folders), grasp.txt: bench_grasp with its phase breakdown.
+# About 90 s of GPU time after the install.
 # Dry run: GPU_LANES_DEVICE=cpu OUT=/tmp/gl bash bench/gpu_lanes.sh (CPU: serial only, M = 2)
 set -u
 DEV=${GPU_LANES_DEVICE:-cuda}
@@ -28,3 +29,7 @@ echo "=== fine liver: lanes"
 timeout --kill-after=10 200 python3 -m bench.bench_mppi --device "$DEV" --scenes liver-fine/auto \
   --schedules "${FINE[@]}" --modes mppi --rollouts "${FM[@]}" --out "$OUT/fine" 2>&1 | grep -v Warning \
   | tee "$OUT/fine.txt" | grep '^| liver'
+echo "=== grasp selection on liver-fine: where its time goes (coarse / refined, models / settle+probe / servo)"
+if [[ $DEV != cpu ]]; then GR=(--fine --scenarios liver_1 liver_4 --repeats 1); else GR=(--scenarios liver_1 --candidates 2 --repeats 1); fi
+timeout --signal=INT --kill-after=10 120 python3 -m bench.bench_grasp --device "$DEV" "${GR[@]}" 2>&1 | grep -v Warning \
+  | tee "$OUT/grasp.txt" | tail -n 8

@@ -248,6 +248,7 @@ class GraspSelector:
         self.preselected = np.asarray(scene.gripper_points, float).reshape(-1, 3)
         self.G = len(self.preselected)
         self.last_timing: dict[str, float] = {}
+        self._phases: dict[str, float] = {}
         self._fixed_distance: np.ndarray | None = None  # per mesh tet: distance to the nearest clamped node
 
     # ------------------------------------------------------------------ one batch
@@ -287,6 +288,7 @@ class GraspSelector:
         lo, hi = (np.asarray(b, float) for b in sc.workspace)
         grip0 = sets.copy()  # (C, G, 3)
         setup_s = time.perf_counter() - t0
+        self._add_time("models_s", setup_s)
 
         # 0. with gravity: each copy settles on its own grasp first (the plant's state settled on another one)
         st1 = make_state(rep.model, 1)
@@ -307,6 +309,8 @@ class GraspSelector:
         ctrl = Control(wp.array(targets.reshape(Wp, C * G, 3).astype(np.float32), dtype=wp.vec3, device=self.device))
         solver.step(st, st, ctrl, 0.1)
         y = self._points(rep, st)  # (W, C, P, 3)
+        t_servo = time.perf_counter()
+        self._add_time("settle_probe_s", t_servo - t0 - setup_s)
         J = np.zeros((C, 3 * P, 3 * G))
         for g in range(G):
             for a in range(D):
@@ -374,6 +378,8 @@ class GraspSelector:
             k += 1
             if k - 1 - int(last_move.max()) >= cfg.settle_steps:  # every copy has settled after its last move
                 break
+        self._add_time("servo_s", time.perf_counter() - t_servo)
+        self._add_time("servo_steps", k)
         end = np.minimum(last_move + cfg.settle_steps, k - 1)  # (C,) the step whose state counts for each copy
         c_idx = np.arange(C)
         y = np.array(y_hist)[end, c_idx]  # (C, P, 3)
@@ -393,6 +399,9 @@ class GraspSelector:
         return [GraspScore(points=sets[c], final_error=final[c], peak_strain=float(peak_s[c]),
                            peak_force=float(peak_f[c]), reached=bool(reached[c]), score=float(score[c]),
                            displacement=grip[c] - grip0[c], preselected=pre[c]) for c in range(C)]  # fmt: skip
+
+    def _add_time(self, key: str, value: float) -> None:
+        self._phases[key] = self._phases.get(key, 0.0) + value
 
     def _monitored(self, grasped: np.ndarray) -> np.ndarray:
         """(T,) bool mesh order: ``Scene.strain_monitored_tets`` of the clamps and these grasped nodes, with the
@@ -432,6 +441,7 @@ class GraspSelector:
         whose grasp may change (default all; the others keep their preselected points)."""
         cfg = self.config
         t0 = time.perf_counter()
+        self._phases: dict[str, float] = {}  # seconds per phase over the batches (models, settle + probe, servo)
         if candidates is None:
             candidates = candidate_points(self.scene, cfg.candidates, self.task.rest_points, cfg.target_clearance,
                                           cfg.local_candidates, cfg.local_radius)  # fmt: skip
@@ -469,7 +479,7 @@ class GraspSelector:
             rest = [s for s in ranked if all(s is not t for t in top)]
             ranked = sorted(fine, key=lambda s: s.score) + rest
         self.last_timing = {**self.last_timing, "select_s": time.perf_counter() - t0, "coarse_s": coarse_s,
-                            "sets": len(ranked)}  # fmt: skip
+                            "sets": len(ranked), **self._phases}  # fmt: skip
         return ranked
 
 
