@@ -178,6 +178,15 @@ def machine_description(device: str) -> str:
     return f"{name}; Python {platform.python_version()}, warp-lang {wp.config.version}, {platform.system()}"
 
 
+def load_note() -> str:
+    """The machine's load when a run ends (Linux load averages), for a report to say how shared the cores were."""
+    try:
+        one, five, fifteen = os.getloadavg()
+    except OSError:
+        return ""
+    return f"load average {one:.1f} / {five:.1f} / {fifteen:.1f} over 1 / 5 / 15 min at the end, {os.cpu_count()} cores"
+
+
 def _summary(rs: list[RunResult]) -> dict:
     if not rs:
         nan = float("nan")

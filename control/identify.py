@@ -24,8 +24,8 @@ follow a tissue whose stiffness changes):
     P^-1 <- (P + Q)^-1 + H^T H,    theta <- theta + P H^T r        (r, H scaled by the noise)
 
 The posterior P gives the uncertainty. Why this and not a particle filter or CEM: the gripper force is
-proportional to E for a given deformation, so the problem is close to linear in log E and a Gauss-Newton step
-from 0.4x or 2.5x lands within a few percent in two or three iterations, with R = 1 + n hypotheses (2 for E
+proportional to E for a given deformation, so the problem is close to linear in log E and Gauss-Newton steps
+from 0.4x or 2.5x land within a few percent in two or three iterations, with R = 1 + n hypotheses (2 for E
 alone, 4 for E, attachment and inclusion; plus the probes). A particle filter needs its particles to cover the
 prior at the accuracy wanted (10% in E over a 0.4-2.5x prior is ~20 particles per parameter, 8000 for three)
 or many resampling rounds, and CEM needs several batches per estimate; both cost 10-1000x the worlds for the

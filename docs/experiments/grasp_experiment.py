@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from control.experiment import machine_description
+from control.experiment import load_note, machine_description
 from control.grasp import GraspConfig, GraspSelector
 from control.runner import build_scenario, run_scenario
 from control.scenario import parse_scenario
@@ -203,7 +203,7 @@ def write_report(folder: Path) -> Path:
         if not p.exists():
             continue
         doc = json.loads(p.read_text())
-        shared = " (2 cores shared with four other jobs)" if doc["device"] == "cpu" else ""
+        shared = f" ({doc['load']})" if doc.get("load") else ""
         out += [f"## {title}", "", f"{doc['machine']}, commit {doc['commit']}, {doc['wall_s'] / 60:.1f} min wall"
                 f"{shared}.", "", HEADER]  # fmt: skip
         out += [_row(r) for r in doc["runs"]]
@@ -239,7 +239,7 @@ def main() -> None:
         return
     t0 = time.perf_counter()
     recs = {"select": part_select, "hidden": part_hidden}[a.part](a)
-    doc = {"part": a.part, "machine": machine_description(a.device), "device": a.device,
+    doc = {"part": a.part, "machine": machine_description(a.device), "device": a.device, "load": load_note(),
            "wall_s": time.perf_counter() - t0, "commit": _commit(), "quick": a.quick, "runs": recs}  # fmt: skip
     suffix = "_quick" if a.quick else ("" if a.device == "cpu" else f"_{a.device.split(':')[0]}")
     suffix += "_fine" if a.fine else ""

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from control.experiment import machine_description
+from control.experiment import load_note, machine_description
 from control.identify import Identifier, IdentifyConfig, with_inclusion
 from control.identify_loop import IdentifyingController, ObservationNoise
 from control.mppi import MPPI
@@ -359,8 +359,8 @@ def main() -> None:
     recs = {"estimates": part_estimates, "protocol": part_protocol, "seeds": part_seeds, "inclusion": part_inclusion,
             "step": part_step}[a.part](a)  # fmt: skip
     wall = time.perf_counter() - t0
-    doc = {"part": a.part, "machine": machine_description(a.device), "device": a.device, "wall_s": wall,
-           "commit": _commit(), "quick": a.quick, "runs": recs}  # fmt: skip
+    doc = {"part": a.part, "machine": machine_description(a.device), "device": a.device, "load": load_note(),
+           "wall_s": wall, "commit": _commit(), "quick": a.quick, "runs": recs}  # fmt: skip
     suffix = "_quick" if a.quick else ("" if a.device == "cpu" else f"_{a.device.split(':')[0]}")
     suffix += "_fine" if a.fine else ""
     path = a.out / f"identification_{a.part}{suffix}.json"

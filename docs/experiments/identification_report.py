@@ -253,7 +253,7 @@ def write_report(folder: Path = HERE) -> Path:
            "itself gets the plant's state, as everywhere in this project.", ""]  # fmt: skip
     for name, doc in parts.items():
         if doc:
-            shared = " (2 cores shared with four other jobs)" if doc["device"] == "cpu" else ""
+            shared = f" ({doc['load']})" if doc.get("load") else ""
             out.append(
                 f"- `{name}`: {doc['machine']}, commit {doc['commit']}, {doc['wall_s'] / 60:.1f} min wall{shared}."
             )
