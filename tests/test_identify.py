@@ -110,6 +110,20 @@ def test_identifies_a_known_plant_youngs_modulus_not_its_prior(patch, prior_fact
     assert est[-1].updates == 8
 
 
+@pytest.mark.parametrize("prior_factor", [0.4, 2.5])
+def test_the_iterated_update_lands_where_one_linearization_falls_short(patch, prior_factor):
+    """From exact observations of a scripted pull: the update linearized again at its new estimate (the default, up
+    to 3 replays) is at least 3x closer to the plant's E after two steps than one linearization (measured: 2.7% /
+    5.5% against 11.3% / 19.7% off from 0.4x / 2.5x; the first step is the trust region's)."""
+    off = {}
+    for gn in (1, 3):
+        plant = Plant(patch)
+        config = IdentifyConfig(gauss_newton_iterations=gn)
+        est = _identify(patch, plant, prior_factor * PATCH_E, steps=2, config=config)
+        off[gn] = abs(est[-1].values["youngs_modulus"] / PATCH_E - 1)
+    assert off[3] < off[1] / 3, off
+
+
 def test_identifies_with_half_a_millimetre_of_position_noise(patch):
     """0.5 mm Gaussian noise on every tracked coordinate (and 0.01 N on the force): within 10% after 10 steps."""
     true_E = 0.7 * PATCH_E
