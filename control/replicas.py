@@ -66,6 +66,13 @@ class CopyGrasp:
         return cls(nodes=nodes, positions=rest_gripper_positions(model))
 
 
+def _tile_by_colour(a: np.ndarray, offs: np.ndarray, R: int) -> np.ndarray:
+    """(R x len(a), ...): ``a``'s rows in replica order, colour by colour (``offs`` (C + 1,)), each colour's block
+    repeated R times: ``a[tet_src]`` without the gather."""
+    return np.concatenate([np.broadcast_to(a[offs[c] : offs[c + 1]], (R, offs[c + 1] - offs[c], *a.shape[1:]))
+                           .reshape(-1, *a.shape[1:]) for c in range(len(offs) - 1)])  # fmt: skip
+
+
 class Replicas:
     """A replica model of ``base`` with ``copies`` copies (see the module docstring).
 
@@ -108,10 +115,11 @@ class Replicas:
         tet_copy = np.concatenate([np.repeat(np.arange(R), offs[c + 1] - offs[c]) for c in range(len(offs) - 1)])
         att_src = np.concatenate([np.tile(np.arange(a_offs[c], a_offs[c + 1]), R) for c in range(len(a_offs) - 1)])
         att_copy = np.concatenate([np.repeat(np.arange(R), a_offs[c + 1] - a_offs[c]) for c in range(len(a_offs) - 1)])
-        self.tet_src, self.tet_copy = tet_src.astype(int), tet_copy.astype(int)
+        self.tet_src, self.tet_copy = tet_src.astype(int, copy=False), tet_copy.astype(int, copy=False)
         self._offs = offs
 
-        tets = base.tets_np[tet_src] + (tet_copy * N)[:, None]
+        # per-tet arrays in replica order by tiling each colour's block (a gather of R x T rows took 10x longer)
+        tets = _tile_by_colour(base.tets_np, offs, R) + (tet_copy * N)[:, None]
         scale0 = base.tet_stiffness_scale.numpy().astype(np.float64)
         scale = np.tile(scale0, (R, 1)) if tet_scale is None else np.asarray(tet_scale, float).reshape(R, T)
         mon0 = base.tet_strain_monitored_np.astype(bool)
@@ -155,8 +163,8 @@ class Replicas:
             num_nodes=R * N, num_tets=R * T, num_grippers=R * G,
             rest_positions=f32(np.tile(rest, (R, 1)), wp.vec3),
             tets=i32(tets),
-            tet_rest_inv=wp.array(base.tet_rest_inv.numpy()[tet_src], dtype=wp.mat33, device=d),
-            tet_volume=f32(base.tet_volume.numpy()[tet_src]),
+            tet_rest_inv=wp.array(_tile_by_colour(base.tet_rest_inv.numpy(), offs, R), dtype=wp.mat33, device=d),
+            tet_volume=f32(_tile_by_colour(base.tet_volume.numpy(), offs, R)),
             tet_stiffness_scale=f32(scale[tet_copy, tet_src]),
             tet_strain_monitored=f32(mon[tet_copy, tet_src]),
             node_mass=f32(mass), node_inv_mass=f32(inv_mass),
