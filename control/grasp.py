@@ -1,9 +1,10 @@
 """Grasp-point selection on the batched simulator: score candidate grasps by a short plan toward the goals.
 
-Candidates (``candidate_points``) are nodes of the reachable tissue surface: surface nodes of the manipulated
-body that face up or sideways (not its underside), are not clamped, tied to a support or next to a clamp, and
-keep ``target_clearance`` from every target (by default the grasp radius: a jaw on the target would hold the very
-tissue to be positioned and hide it); a farthest-point sample of them, plus the scenario's own grasp.
+Candidates (``candidate_points``, ``control.grasp_candidates``) are nodes of the reachable tissue surface: surface
+nodes of the manipulated body that face up or sideways (not its underside), are not clamped, tied to a support or
+next to a clamp, and keep ``target_clearance`` from every target (by default the grasp radius: a jaw on the target
+would hold the very tissue to be positioned and hide it); a farthest-point sample of them, plus the scenario's own
+grasp.
 
 Scoring (``GraspSelector.score``): every candidate grasp set (one point per gripper) is one copy of the tissue
 in a replica model (``control.replicas``), all copies simulated in one batch with the predictor's material and
@@ -39,10 +40,10 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from control.grasp_candidates import candidate_points
 from control.replicas import CopyGrasp, Replicas, copy_world, model_tet_order
 from control.settings import setting, validate
 from control.task import Task
-from sim.mesh import surface_nodes
 from sim.scenes import Scene
 from sim.solver import XPBDSolver, reset_worlds, rest_at_state, with_own_rest_shape
 from sim.types import Control, State, make_state
@@ -142,73 +143,6 @@ class GraspScore:
         }  # fmt: skip
 
 
-def candidate_points(scene: Scene, count: int, targets: np.ndarray | None = None, clearance: float | None = None,
-                     local: int = 0, local_radius: float = 0.06) -> np.ndarray:  # fmt: skip
-    """(C, 3) m: up to ``count`` reachable grasp points on the tissue surface (rest positions of surface nodes),
-    a farthest-point sample, plus up to ``local`` more sampled among those within ``local_radius`` (m) of a target
-    (a grasp near what is to move is the likeliest to move it); see the module docstring for what counts as
-    reachable. ``targets`` (P, 3) m."""
-    nodes = scene.mesh.nodes
-    tets = scene.mesh.tets
-    surf = surface_nodes(tets)
-    if scene.tissue_nodes is not None:
-        surf = np.intersect1d(surf, scene.tissue_nodes)
-    att = scene.attachments
-    tied = np.unique(np.concatenate([np.asarray(att.nodes_a).ravel(), np.asarray(att.nodes_b).ravel()])).astype(int)
-    surf = np.setdiff1d(surf, np.concatenate([scene.fixed, tied]))
-    if len(scene.fixed):
-        d_fixed = np.min(np.linalg.norm(nodes[surf][:, None] - nodes[scene.fixed][None], axis=2), axis=1)
-        surf = surf[d_fixed > 1.5 * scene.grasp_radius]
-    normal = _node_normals(scene)[surf]
-    surf = surf[normal[:, 2] >= -0.3]  # not the underside (it rests on the support or the bed)
-    clearance = scene.grasp_radius if clearance is None else clearance
-    if targets is not None and len(targets) and clearance > 0:
-        d_t = np.min(np.linalg.norm(nodes[surf][:, None] - np.asarray(targets)[None], axis=2), axis=1)
-        surf = surf[d_t >= clearance]
-    if scene.planar and len(surf):  # one layer of a slab: the top
-        top = nodes[surf, 2] >= nodes[surf, 2].max() - 1e-9
-        surf = surf[top]
-    lo, hi = (np.asarray(b, float) for b in scene.workspace)
-    surf = surf[np.all((nodes[surf] >= lo) & (nodes[surf] <= hi), axis=1)]
-    if len(surf) == 0:
-        raise ValueError("no reachable grasp point on the tissue surface (all clamped, tied, underneath or too close "
-                         "to a target)")  # fmt: skip
-    pick = list(_farthest_points(nodes[surf], count))
-    if local and targets is not None and len(targets):
-        d_t = np.min(np.linalg.norm(nodes[surf][:, None] - np.asarray(targets)[None], axis=2), axis=1)
-        near = np.setdiff1d(np.flatnonzero(d_t <= local_radius), pick)
-        if len(near):
-            order = near[np.argsort(d_t[near], kind="stable")]  # start at the one nearest a target
-            pick += list(order[_farthest_points(nodes[surf][order], local)])
-    return nodes[surf[np.asarray(pick, int)]]
-
-
-def _farthest_points(points: np.ndarray, count: int) -> np.ndarray:
-    """Indices into ``points`` of a deterministic farthest-point sample (starting at the lowest index)."""
-    count = min(int(count), len(points))
-    pick = [0]
-    d = np.linalg.norm(points - points[0], axis=1)
-    for _ in range(count - 1):
-        i = int(np.argmax(d))
-        pick.append(i)
-        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
-    return np.asarray(pick)
-
-
-def _node_normals(scene: Scene) -> np.ndarray:
-    """(N, 3) area-weighted outward normals of the tet mesh's boundary at its nodes (0 inside)."""
-    from sim.mesh import boundary_faces
-
-    x = scene.mesh.nodes
-    f = boundary_faces(scene.mesh.tets)
-    n = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])
-    out = np.zeros_like(x)
-    for k in range(3):
-        np.add.at(out, f[:, k], n)
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-30)
-
-
-# ---------------------------------------------------------------------------------------------------- selector
 class GraspSelector:
     """Scores grasp sets for a task from a tissue state (module docstring).
 
