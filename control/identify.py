@@ -396,10 +396,10 @@ class Identifier:
         P_prior_inv = np.linalg.inv(self.P + np.eye(len(prior)) * cfg.process_std**2)
         lin = prior
         for k in range(cfg.gauss_newton_iterations):
-            r, H = self._linearize(command, lin, z_y, z_f)
+            r, H, replayed = self._linearize(command, lin, z_y, z_f)
             if k == 0:
                 self.innovation = float(np.sqrt(np.mean(r**2)))
-                self.last_prediction = dict(self._replayed)
+                self.last_prediction = replayed
             P = np.linalg.inv(P_prior_inv + H.T @ H)
             raw = P @ (H.T @ (r + H @ (lin - prior)))  # the step from the prior mean
             theta = np.clip(prior + np.clip(raw, -cfg.step_limit, cfg.step_limit), self._lo, self._hi)
@@ -416,8 +416,9 @@ class Identifier:
         return est
 
     def _linearize(self, command: np.ndarray, theta: np.ndarray, z_y: np.ndarray, z_f: np.ndarray):
-        """The noise-scaled residual r (m,) of the observation (``z_y`` (O, 3) m, ``z_f`` (G, 3) N) at ``theta``
-        and its Jacobian H (m, n) by finite differences, from one replay of the remembered step."""
+        """The noise-scaled residual r (m,) of the observation (``z_y`` (O, 3) m, ``z_f`` (G, 3) N) at ``theta``,
+        its Jacobian H (m, n) by finite differences, and the replay at ``theta`` (tracked positions, forces), from
+        one replay of the remembered step."""
         cfg = self.config
         n = len(self.names)
         thetas = np.tile(theta, (self.hypotheses, 1))
@@ -438,11 +439,10 @@ class Identifier:
             smooth_y = np.abs(y[1 : n + 1] - y[0]).max(axis=0) * scale
             sig_y[spread_y > CHAOS_RATIO * smooth_y + CHAOS_FLOOR] = np.inf
         self.last_spread = {"positions": spread_y, "force": spread_f}
-        self._replayed = {"positions": y[0], "force": f[0]}
         pred = np.concatenate([(y[: n + 1] / sig_y).reshape(n + 1, -1),
                                (f[: n + 1] / sig_f).reshape(n + 1, -1)], axis=1)  # fmt: skip
         z = np.concatenate([(z_y / sig_y).ravel(), (z_f / sig_f).ravel()])
-        return z - pred[0], ((pred[1:] - pred[0]) / cfg.fd_step).T
+        return z - pred[0], ((pred[1:] - pred[0]) / cfg.fd_step).T, {"positions": y[0], "force": f[0]}
 
     # ------------------------------------------------------------------ the predictor
     def apply(self, mppi) -> None:

@@ -77,16 +77,16 @@ class Scene:
             self.surface_vertices = self.mesh.nodes[used]
             self.surface_faces = inv.reshape(faces.shape)
         self._surface_nodes = surface_nodes(self.mesh.tets)
+        # the nodes a gripper may hold (once per scene: grasp selection asks for hundreds of points); grippers hold
+        # the liver, not the ligament strip under it
+        self._graspable = np.setdiff1d(self._surface_nodes, self.fixed)
+        if self.tissue_nodes is not None:
+            self._graspable = np.intersect1d(self._graspable, self.tissue_nodes)
 
     # ------------------------------------------------------------------ grasps
     def grasped_nodes(self, point: np.ndarray) -> np.ndarray:
         """Surface nodes grasped by a gripper at ``point`` (m): those within ``grasp_radius``, at least the nearest."""
-        cand = self.__dict__.get("_graspable")
-        if cand is None:  # once per scene (grasp selection asks for hundreds of points)
-            cand = np.setdiff1d(self._surface_nodes, self.fixed)
-            if self.tissue_nodes is not None:  # grippers hold the liver, not the ligament strip under it
-                cand = np.intersect1d(cand, self.tissue_nodes)
-            self._graspable = cand
+        cand = self._graspable
         d = np.linalg.norm(self.mesh.nodes[cand] - point, axis=1)
         sel = cand[d <= self.grasp_radius]
         return sel if len(sel) else cand[[int(np.argmin(d))]]

@@ -169,6 +169,26 @@ def fused_control_step(
     block_sync()
 
 
+@wp.func
+def fused_step_end(
+    w: int,
+    lane: int,
+    nb: int,
+    peaks: PeakInputs,
+    x: wp.array2d(dtype=wp.vec3),
+    gripper_end: wp.array2d(dtype=wp.vec3),
+    gripper_out: wp.array2d(dtype=wp.vec3),
+    num_grippers_out: int,
+):
+    """After ``fused_control_step`` (which ends with a barrier): the safety peaks of positions ``x`` where
+    ``peaks.on`` (uniform over the block, so every lane reaches the reductions), then the grippers' new positions
+    (every lane is done with gripper_start, which may be the same array)."""
+    if peaks.on != 0:
+        block_peaks(w, lane, nb, peaks, x)
+    for k in range(lane, num_grippers_out, nb):
+        gripper_out[w, k] = gripper_end[w, k]
+
+
 def step_worlds_fused(
     # Model:
     inv_mass: wp.array(dtype=float),
@@ -220,10 +240,7 @@ def step_worlds_fused(
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, x, v, x_prev, lambdas,
     )  # fmt: skip
-    if peaks.on != 0:  # uniform over the block; fused_control_step ended with a barrier
-        block_peaks(w, lane, nb, peaks, x)
-    for k in range(lane, num_grippers_out, nb):  # after the last barrier: every lane is done with gripper_start
-        gripper_out[w, k] = gripper_end[w, k]
+    fused_step_end(w, lane, nb, peaks, x, gripper_end, gripper_out, num_grippers_out)
 
 
 def step_worlds_fused_shared(
@@ -296,10 +313,7 @@ def step_worlds_fused_shared(
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, xs, v, x_prev, lam,
     )  # fmt: skip
-    if peaks.on != 0:  # uniform over the block; fused_control_step ended with a barrier
-        block_peaks(w, lane, nb, peaks, xs)
-    for k in range(lane, num_grippers_out, nb):  # after the last barrier: every lane is done with gripper_start
-        gripper_out[w, k] = gripper_end[w, k]
+    fused_step_end(w, lane, nb, peaks, xs, gripper_end, gripper_out, num_grippers_out)
     for i in range(lane, num_nodes, nb):
         x[w, i] = xs[w, i]
 
@@ -376,10 +390,7 @@ def _dynamic_shared_py(num_bytes: int):
             weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps,
             iterations, gripper_start, gripper_end, xs, v, x_prev, lam,
         )  # fmt: skip
-        if peaks.on != 0:  # uniform over the block; fused_control_step ended with a barrier
-            block_peaks(w, lane, nb, peaks, xs)
-        for k in range(lane, num_grippers_out, nb):
-            gripper_out[w, k] = gripper_end[w, k]
+        fused_step_end(w, lane, nb, peaks, xs, gripper_end, gripper_out, num_grippers_out)
         for i in range(lane, num_nodes, nb):
             x[w, i] = xs[w, i]
 
