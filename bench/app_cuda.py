@@ -24,6 +24,7 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -72,24 +73,35 @@ def _free_port() -> int:
 
 
 class Driver(threading.Thread):
-    """Plays the user: a finished run gets the other goal and Start autonomy again."""
+    """Plays the user: a finished run gets the other goal and Start autonomy again. Counts the seconds the session
+    spends in autonomy (``autonomy_s``, polled every ``POLL_S``): the gaps between runs push no mesh (the tissue is
+    at rest), so the mesh rate while autonomy runs is counted over these seconds alone."""
+
+    POLL_S = 0.02
 
     def __init__(self, session, goals: list[np.ndarray]) -> None:
         super().__init__(daemon=True)
         self.s, self.goals = session, goals
         self.runs = 0
+        self.autonomy_s = 0.0
         self.stop = threading.Event()
 
     def run(self) -> None:
         started = True
+        last = time.perf_counter()
         while not self.stop.is_set():
+            now = time.perf_counter()
+            if self.s.mode == "autonomy":
+                self.autonomy_s += now - last
+            last = now
             if self.s.mode != "autonomy":
                 if started:  # the last run ended: the other goal
                     self.s.set_goal(0, self.goals[self.runs % 2])
                     self.runs += 1
                     time.sleep(0.2)  # the goal reaches a snapshot before the start is judged against it
+                    last = time.perf_counter()
                 started = self.s.start_autonomy()[0]
-            time.sleep(0.1)
+            time.sleep(self.POLL_S)
 
 
 def main() -> None:
@@ -98,6 +110,9 @@ def main() -> None:
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--minutes", type=float, default=10.0, help="autonomy in real-time pacing (phase 1)")
     ap.add_argument("--fast-minutes", type=float, default=1.0, help="then as fast as possible (phase 2)")
+    ap.add_argument("--fast-switch-ms", type=float, nargs="+", default=[0.0],
+                    help="one fast phase per value: Python's GIL switch interval (sys.setswitchinterval) in it, ms; "
+                         "0: the app's own")  # fmt: skip
     ap.add_argument("--sample-s", type=float, default=10.0)
     ap.add_argument("--settle-s", type=float, default=20.0, help="rates leave out each phase's first seconds")
     ap.add_argument("--scene", default=None, help="a scene instead of the demo's (the demo's target and goal)")
@@ -120,7 +135,7 @@ def main() -> None:
     stop_render = threading.Event()
     render = threading.Thread(target=app.run, kwargs={"stop": stop_render}, daemon=True)
     render.start()
-    counter = MeshCounter(app.server.get_port())
+    counter = MeshCounter(app.server.get_port(), gate=lambda: s.mode == "autonomy")
     counter.start()
     counter.connected.wait(60)
     driver = Driver(s, [goal, start])
@@ -128,7 +143,11 @@ def main() -> None:
     setup_s = time.perf_counter() - t_start
 
     samples: list[dict] = []
-    phases = [("real time", True, args.minutes), ("as fast as possible", False, args.fast_minutes)]
+    own_switch_s = sys.getswitchinterval()
+    phases = [("real time", True, args.minutes, own_switch_s)]
+    for ms in args.fast_switch_ms:
+        name = "as fast as possible" + (f", switch {ms:g} ms" if ms > 0 else "")
+        phases.append((name, False, args.fast_minutes, ms * 1e-3 if ms > 0 else own_switch_s))
     t0 = time.perf_counter()
     print(f"{'t (s)':>7} {'phase':<20} {'RSS MiB':>8} {'GPU MiB':>8} {'iterations':>10} {'mesh frames':>11} "
           f"{'Hz':>7} {'x real':>7} {'ms/it':>7} {'runs':>5}", flush=True)  # fmt: skip
@@ -138,7 +157,10 @@ def main() -> None:
         g, source = gpu_mib(s.device)
         row = {"t_s": time.perf_counter() - t0, "phase": phase, "rss_mib": rss_mib(), "gpu_mib": g,
                "gpu_source": source, "iterations": s.autonomy_steps, "mesh_frames": counter.mesh_frames,
-               "frames": counter.frames, "control_hz": snap.control_hz, "realtime_factor": snap.realtime_factor,
+               "frames": counter.frames,
+               "autonomy_mesh_frames": counter.gated_mesh_frames, "autonomy_s": driver.autonomy_s,
+               "switch_ms": 1e3 * sys.getswitchinterval(), "control_hz": snap.control_hz,
+               "realtime_factor": snap.realtime_factor,
                "ms_per_iteration": snap.ms_per_iteration, "runs": driver.runs}  # fmt: skip
         samples.append(row)
         print(f"{row['t_s']:7.0f} {phase:<20} {row['rss_mib']:8.1f} {g:8.0f} {row['iterations']:10d} "
@@ -146,8 +168,9 @@ def main() -> None:
               f"{row['ms_per_iteration']:7.1f} {row['runs']:5d}", flush=True)  # fmt: skip
 
     try:
-        for phase, realtime, minutes in phases:
+        for phase, realtime, minutes, switch_s in phases:
             s.set_realtime(realtime)
+            sys.setswitchinterval(switch_s)
             t_end = time.perf_counter() + 60.0 * minutes
             sample(phase)
             while time.perf_counter() < t_end:
@@ -165,15 +188,20 @@ def main() -> None:
         app.stop()
 
     rows = []
-    for phase, _, _ in phases:
+    for phase, *_ in phases:
         ph = [r for r in samples if r["phase"] == phase]
         if not ph:
             continue
         steady = [r for r in ph if r["t_s"] - ph[0]["t_s"] >= args.settle_s] or ph[-1:]
         a, b = steady[0], ph[-1]
         per_s = {k: (b[k] - a[k]) / max(b["t_s"] - a["t_s"], 1e-9) for k in ("mesh_frames", "frames", "iterations")}
+        busy = b["autonomy_s"] - a["autonomy_s"]
+        per_s["autonomy_mesh"] = (b["autonomy_mesh_frames"] - a["autonomy_mesh_frames"]) / max(busy, 1e-9)
+        per_s["autonomy_iterations"] = (b["iterations"] - a["iterations"]) / max(busy, 1e-9)
+        busy_frac = busy / max(b["t_s"] - a["t_s"], 1e-9)
         ran = (ph[-1]["t_s"] - ph[0]["t_s"]) / 60.0  # minutes (less than asked if interrupted)
-        rows.append((phase, ran, per_s["mesh_frames"], per_s["frames"], per_s["iterations"],
+        rows.append((phase, ran, per_s["mesh_frames"], per_s["autonomy_mesh"], busy_frac, per_s["frames"],
+                     per_s["iterations"], per_s["autonomy_iterations"],
                      float(np.median([r["control_hz"] for r in steady])),
                      float(np.median([r["realtime_factor"] for r in steady])),
                      float(np.median([r["ms_per_iteration"] for r in steady]))))  # fmt: skip
@@ -192,12 +220,16 @@ def main() -> None:
         f"{samples[-1]['iterations']} iterations" + (f"; client error: {counter.error}" if counter.error else "")
     )
     print(
-        "| pacing | minutes | mesh updates/s at the client | ws frames/s | controller iterations/s | control Hz "
-        "(status) | x real time | ms/iteration |"
+        "| pacing | minutes | mesh updates/s at the client | the same while autonomy runs | time in autonomy | "
+        "ws frames/s | controller iterations/s | the same while autonomy runs | control Hz (status) | x real time | "
+        "ms/iteration |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r[0]} | {r[1]:.2f} | {r[2]:.1f} | {r[3]:.1f} | {r[4]:.1f} | {r[5]:.1f} | {r[6]:.2f} | {r[7]:.1f} |")
+        print(
+            f"| {r[0]} | {r[1]:.2f} | {r[2]:.1f} | {r[3]:.1f} | {100 * r[4]:.0f} % | {r[5]:.1f} | {r[6]:.1f} | "
+            f"{r[7]:.1f} | {r[8]:.1f} | {r[9]:.2f} | {r[10]:.1f} |"
+        )
     print(f"resident memory: {growth('rss_mib')}")
     print(f"GPU memory ({samples[-1]['gpu_source']}): {growth('gpu_mib')}")
     if args.out is not None:

@@ -62,12 +62,14 @@ class MeshCounter(threading.Thread):
     every frame and, with ``count_mesh``, the frames carrying a tissue vertex update (decoding each frame costs the
     client CPU: off where a benchmark measures the machine's CPU)."""
 
-    def __init__(self, port: int, count_mesh: bool = True) -> None:
+    def __init__(self, port: int, count_mesh: bool = True, gate=None) -> None:
         super().__init__(daemon=True)
         self.port = port
         self.count_mesh = count_mesh
+        self.gate = gate  # () -> bool: mesh frames received while it holds are counted again in gated_mesh_frames
         self.frames = 0
         self.mesh_frames = 0
+        self.gated_mesh_frames = 0
         self.stop = threading.Event()
         self.connected = threading.Event()
         self.error: str | None = None
@@ -88,6 +90,8 @@ class MeshCounter(threading.Thread):
                     self.frames += 1
                     if self.count_mesh and isinstance(msg, bytes) and carries_mesh(msg):
                         self.mesh_frames += 1
+                        if self.gate is not None and self.gate():
+                            self.gated_mesh_frames += 1
 
         try:
             asyncio.run(main())

@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# Session 10's GPU work, in two back-to-back device calls after the kit's stage call (run from the repository root):
+#   call 1: carry [".devkit/b", ".whl", ".whl_app"], timeout_s 600,
+#           command `source .devkit/b/install.sh && bash bench/gpu_session10.sh bench`
+#   call 2 (at once, while the machine is warm): carry [], timeout_s 600,
+#           command `bash bench/gpu_session10.sh collect`
+# bench: (1) coarse liver at M = 300, lanes per world 96..192 against the default (issue 15's 1.5 ms); (2) the fused
+#   step's breakdown (bench/fused_breakdown.py: per-phase latency measured); (3) grasp selection on liver-fine with its
+#   phases (issue 14's 2 s); then (4) starts the web app on CUDA in a process session of its own (setsid: it outlives
+#   the call) for 10 minutes of real-time autonomy and 2 x 1 minute as fast as possible (at the app's GIL switch
+#   interval, then at 1 ms), and follows its log until the call's END_S.
+# collect: waits for the app to finish (at most COLLECT_S), then copies its log and samples to $OUT.
+# $OUT: coarse.txt, breakdown.txt/.json, grasp.txt, app.log, app_cuda.json (call 2; a partial copy in call 1).
+# Dry run on the CPU: GPU10_DEVICE=cpu OUT=/tmp/g10 bash bench/gpu_session10.sh bench; ... collect
+set -u
+MODE=${1:-bench}
+DEV=${GPU10_DEVICE:-cuda}
+OUT=${OUT:-/tmp/gpu10_out}
+APP_DIR=/tmp/app10
+START=$(date +%s)
+el() { echo $(( $(date +%s) - START )); }
+source bench/gpu_env.sh
+if [[ $DEV != cpu ]]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_app/*.whl \
+    2>/dev/null || true
+  LANES=(96 112 128 144 160 192); M=300; BM=300; APP=(--minutes 10 --fast-minutes 1 --fast-switch-ms 0 1)
+  BD=(--scenes liver/auto liver-fine/auto --schedules fused_shared_fast fused_shared_fast:128 --rollouts 300)
+  GR=(--fine --scenarios liver_1 liver_4 --repeats 1); END_S=${END_S:-575}; COLLECT_S=${COLLECT_S:-560}
+else
+  LANES=(); M=2; BM=2; APP=(--minutes 0.3 --fast-minutes 0.2 --fast-switch-ms 0 1 --sample-s 5 --settle-s 5)
+  BD=(--scenes patch --schedules serial --rollouts 2 --reps 1)
+  GR=(--scenarios liver_1 --candidates 2 --repeats 1); END_S=${END_S:-100}; COLLECT_S=${COLLECT_S:-120}
+  export PYTHONPATH=$PWD
+fi
+if [[ $MODE == bench ]]; then
+  echo "=== 1. coarse liver, M = $M: lanes per world ($(el)s)"
+  SCH=(); for b in "${LANES[@]}"; do SCH+=("fused_shared_fast:$b"); done
+  [[ $DEV != cpu ]] && SCH+=(fused_shared_fast) || SCH=(serial)
+  timeout --kill-after=10 150 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto --schedules "${SCH[@]}" \
+    --modes mppi sim --rollouts "$M" --out "$OUT/coarse.json" 2>&1 | grep -v Warning | tee "$OUT/coarse.txt" | grep '^| liver'
+  echo "=== 2. the fused step's breakdown ($(el)s)"
+  timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
+    2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'
+  echo "=== 3. grasp selection on liver-fine, its phases ($(el)s)"
+  timeout --signal=INT --kill-after=10 120 python3 -m bench.bench_grasp --device "$DEV" "${GR[@]}" 2>&1 \
+    | grep -v Warning | tee "$OUT/grasp.txt" | tail -n 10
+  echo "=== 4. the app on $DEV, in a session of its own ($(el)s)"
+  rm -rf "$APP_DIR"; mkdir -p "$APP_DIR"
+  setsid nohup python3 -m bench.app_cuda --device "$DEV" "${APP[@]}" --out "$APP_DIR/app_cuda.json" \
+    > "$APP_DIR/app.log" 2>&1 < /dev/null &
+  echo $! > "$APP_DIR/pid"
+  while (( $(el) < END_S )) && kill -0 "$(cat "$APP_DIR/pid")" 2>/dev/null; do sleep 15; tail -n 1 "$APP_DIR/app.log"; done
+else
+  echo "=== the app: waiting for it to finish ($(el)s)"
+  while (( $(el) < COLLECT_S )) && kill -0 "$(cat "$APP_DIR/pid" 2>/dev/null || echo 0)" 2>/dev/null; do
+    sleep 10
+  done
+  kill -0 "$(cat "$APP_DIR/pid" 2>/dev/null || echo 0)" 2>/dev/null && echo "app still running at $(el)s: partial results"
+  grep -v Warning "$APP_DIR/app.log" | tail -n 14
+fi
+cp "$APP_DIR/app.log" "$APP_DIR/app_cuda.json" "$OUT/" 2>/dev/null || true
+echo "=== done ($(el)s)"
