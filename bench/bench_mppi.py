@@ -105,6 +105,11 @@ def accuracy_settings(predictor: tuple[int, int] | None = None, peaks_apart: boo
         )
         settings.update(peaks_in_step=bool(peaks_in_step), peaks_block_dim=peaks_block_dim,
                         source=f"{settings['source']} {note}")  # fmt: skip
+    from sim.peaks import WorldPeaks
+
+    settings["peaks_screened"] = WorldPeaks.SCREEN is not False  # (None: on CUDA)
+    if WorldPeaks.SCREEN is False:
+        settings["source"] += ", every monitored tet's strain in float64 (--peaks-unscreened)"
     return settings
 
 
@@ -506,6 +511,11 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="with --peaks-apart: their lanes per world (default sim.peaks.default_block_dim)",
     )
+    p.add_argument(
+        "--peaks-unscreened",
+        action="store_true",
+        help="the strain peaks' float64 value for every monitored tet (sim.peaks.WorldPeaks.SCREEN off; session 9)",
+    )
     p.add_argument("--out", type=Path, default=None)
     p.add_argument(
         "--merge",
@@ -535,6 +545,10 @@ def main(argv: list[str] | None = None) -> int:
             assert len(predictor) == 2 and min(predictor) >= 1
         except (ValueError, AssertionError):
             p.error(f"--predictor must be SUBSTEPSxITERATIONS, e.g. 1x2, got {a.predictor!r}")
+    if a.peaks_unscreened:
+        from sim.peaks import WorldPeaks
+
+        WorldPeaks.SCREEN = False
     if a.peaks_block_dim is not None and not 1 <= a.peaks_block_dim <= 1024:
         p.error(f"--peaks-block-dim must lie in [1, 1024], got {a.peaks_block_dim}")
     if a.peaks_block_dim is not None and not a.peaks_apart:

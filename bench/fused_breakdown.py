@@ -4,12 +4,14 @@
         --schedules fused_shared_fast fused_shared_fast:128
 
 For each scene label (``bench.bench_mppi.bench_scene``: ``/cap`` and ``@colouring`` as there), M and fused schedule
-label (``:B`` lanes per world), the predictor alone (``bench.bench_mppi.bench_sim_case``: reset, ``horizon`` fused
-steps and their safety peaks, one CUDA graph) is timed at each setting of ``SETTINGS`` and the medians are fitted by
-least squares as T = H (a + b substeps + c substeps iterations). c is one sweep's cost, so the latency of one
-dependent colour phase is measured as c / (colours + contact) rather than derived from a total: a phase's
-projection plus its barrier. a holds the step's fixed cost (its closing barrier, the peaks, the launch's share),
-b a substep's (predict and grasp placement, the velocities, the lambda reset and its barrier). Prints a Markdown
+label (``:B`` lanes per world), the predictor alone (``rollout_time``: reset and ``horizon`` fused steps without
+safety peaks, one CUDA graph) is timed at each setting of ``SETTINGS``, and the medians are fitted by least squares
+as T = H (a + b substeps + c substeps iterations). c is one sweep's cost, so the latency of one dependent colour
+phase is measured as c / (colours + contact) rather than derived from a total: a phase's projection plus its
+barrier. a holds the step's fixed cost (the shared memory's load and store, its closing barrier, the launch's
+share), b a substep's (predict and grasp placement, the velocities, the lambda reset and its barrier). Then the
+rollout at the GPU predictor's 1 x 2 with the safety peaks (``PEAKS``: in the step's epilogue, screened or not,
+and in a launch of their own): their cost per step is the difference. Prints a Markdown
 table; ``--out`` writes the rows as JSON.
 """
 
@@ -37,8 +39,58 @@ def fit(times: dict[tuple[int, int], float], horizon: int) -> tuple[float, float
     return float(a), float(b), float(c), float(np.max(np.abs(A @ np.array([a, b, c]) - y) / y))
 
 
+def rollout_time(label: str, M: int, device: str, schedule: str, reps: int, horizon: int, substeps: int,
+                 iterations: int, peaks: str = "none") -> float:  # fmt: skip
+    """Median s of one replay of the predictor's rollout (reset + ``horizon`` steps, one CUDA graph on CUDA);
+    ``peaks``: none | in_step (the fused step's epilogue, screened) | in_step_unscreened (every monitored tet's
+    strain in float64, session 9's) | apart (a launch of their own per step)."""
+    import statistics
+    import time
+
+    import warp as wp
+
+    from bench.bench_mppi import bench_scene, configure
+    from sim.peaks import WorldPeaks
+    from sim.solver import XPBDSolver, reset_worlds
+    from sim.types import make_control, make_state
+
+    model = bench_scene(label, M).build(device=device)
+    solver = XPBDSolver(model, substeps=substeps, iterations=iterations)
+    configure(solver, schedule)
+    plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)
+    lists = WorldPeaks(model, screen=peaks != "in_step_unscreened")
+    s, f = wp.zeros(M, dtype=float, device=device), wp.zeros(M, dtype=float, device=device)
+    in_step = (lists, s, f) if peaks.startswith("in_step") else None
+
+    def rollout():
+        reset_worlds(plant, state)
+        for _ in range(horizon):
+            solver.step(state, state, ctl, 0.1, peaks=in_step)
+            if peaks == "apart":
+                lists.launch(state.positions, s, f)
+
+    rollout()
+    wp.synchronize_device(device)
+    run = rollout
+    if wp.get_device(device).is_cuda:
+        with wp.ScopedCapture(device=device) as cap:
+            rollout()
+        run = lambda: wp.capture_launch(cap.graph)
+        run()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        run()
+        wp.synchronize_device(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+PEAKS = ("in_step", "in_step_unscreened", "apart")  # timed at MPPIConfig.gpu()'s 1 x 2 against no peaks
+
+
 def breakdown(label: str, M: int, device: str, schedule: str, reps: int, horizon: int) -> dict:
-    from bench.bench_mppi import accuracy_settings, bench_scene, bench_sim_case
+    from bench.bench_mppi import bench_scene
 
     model = bench_scene(label, M).build(device="cpu")
     colours = len(model.tet_colour_offsets) - 1
@@ -46,15 +98,15 @@ def breakdown(label: str, M: int, device: str, schedule: str, reps: int, horizon
     largest = int((np.diff(model.tet_colour_offsets) + np.diff(model.attach_colour_offsets)).max(initial=1))
     times = {}
     for sub, it in SETTINGS:
-        settings = {**accuracy_settings((sub, it)), "horizon": horizon}
-        row = bench_sim_case(label, M, device, schedule, reps, settings)
-        times[(sub, it)] = row.median_s
-        print(f"fused_breakdown: {label} M={M} {schedule} {sub}x{it}: {row.median_s * 1e3:.3f} ms", file=sys.stderr,
-              flush=True)  # fmt: skip
+        times[(sub, it)] = rollout_time(label, M, device, schedule, reps, horizon, sub, it)
+        print(f"fused_breakdown: {label} M={M} {schedule} {sub}x{it}: {times[(sub, it)] * 1e3:.3f} ms",
+              file=sys.stderr, flush=True)  # fmt: skip
+    peaks = {k: rollout_time(label, M, device, schedule, reps, horizon, 1, 2, k) - times[(1, 2)] for k in PEAKS}
     a, b, c, resid = fit(times, horizon)
     return {"scene": label, "M": M, "schedule": schedule, "colours": colours, "contact": contact,
             "largest_colour": largest, "horizon": horizon, "times_s": {f"{s}x{i}": t for (s, i), t in times.items()},
-            "a_s": a, "b_s": b, "c_s": c, "phase_s": c / (colours + contact), "max_rel_residual": resid}  # fmt: skip
+            "a_s": a, "b_s": b, "c_s": c, "phase_s": c / (colours + contact), "max_rel_residual": resid,
+            "peaks_s": peaks}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,8 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"device {wp.get_device(a.device).name}; the predictor alone (reset, H = {a.horizon} steps, safety peaks), "
           "fit T = H (a + b substeps + c substeps iterations)")  # fmt: skip
     print("| scene | M | schedule | colours (+contact) | largest | " + " | ".join(heads)
-          + " | a us/step | b us/substep | c us/sweep | us/phase | fit residual |")  # fmt: skip
-    print("|" + "---|" * (len(heads) + 10))
+          + " | a us/step | b us/substep | c us/sweep | us/phase | fit residual | "
+          + " | ".join(f"peaks {k} us/step" for k in PEAKS) + " |")  # fmt: skip
+    print("|" + "---|" * (len(heads) + 10 + len(PEAKS)))
     rows = []
     for label in a.scenes:
         for M in a.rollouts:
@@ -90,7 +143,9 @@ def main(argv: list[str] | None = None) -> int:
                 cells = [f"{r['times_s'][f'{s}x{i}'] * 1e3:.3f}" for s, i in SETTINGS]
                 print(f"| {label} | {M} | {schedule} | {r['colours']} (+{r['contact']}) | {r['largest_colour']} | "
                       + " | ".join(cells) + f" | {r['a_s'] * 1e6:.1f} | {r['b_s'] * 1e6:.1f} | {r['c_s'] * 1e6:.1f} "
-                      f"| {r['phase_s'] * 1e6:.2f} | {100 * r['max_rel_residual']:.1f} % |", flush=True)  # fmt: skip
+                      f"| {r['phase_s'] * 1e6:.2f} | {100 * r['max_rel_residual']:.1f} % | "
+                      + " | ".join(f"{r['peaks_s'][k] / a.horizon * 1e6:.1f}" for k in PEAKS) + " |",
+                      flush=True)  # fmt: skip
                 if a.out is not None:
                     a.out.write_text(json.dumps(rows, indent=1))
     return 0 if rows else 1

@@ -33,11 +33,26 @@ else
   export PYTHONPATH=$PWD
 fi
 if [[ $MODE == bench ]]; then
+  if [[ $DEV != cpu ]]; then
+    echo "=== 0. CUDA tests: the screened strain peaks, the fused step's epilogue ($(el)s)"
+    timeout --kill-after=10 120 python3 -m pytest -q -p no:cacheprovider -rs \
+      "tests/test_peaks.py::test_screened_strain_peaks_are_the_unscreened_ones_on_cuda" \
+      "tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda" \
+      "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda" 2>&1 | tee "$OUT/pytest.txt" | tail -n 4
+  fi
   echo "=== 1. coarse liver, M = $M: lanes per world ($(el)s)"
   SCH=(); for b in "${LANES[@]}"; do SCH+=("fused_shared_fast:$b"); done
   [[ $DEV != cpu ]] && SCH+=(fused_shared_fast) || SCH=(serial)
   timeout --kill-after=10 150 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto --schedules "${SCH[@]}" \
     --modes mppi sim --rollouts "$M" --out "$OUT/coarse.json" 2>&1 | grep -v Warning | tee "$OUT/coarse.txt" | grep '^| liver'
+  echo "=== 1b. the same with every monitored tet's strain in float64 (session 9's peaks) ($(el)s)"
+  [[ $DEV != cpu ]] && SCH2=(fused_shared_fast:128 fused_shared_fast) || SCH2=(serial)
+  timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto liver-fine/auto \
+    --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --peaks-unscreened --out "$OUT/unscreened.json" 2>&1 \
+    | grep -v Warning | tee "$OUT/unscreened.txt" | grep '^| liver'
+  timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver-fine/auto \
+    --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --out "$OUT/fine.json" 2>&1 \
+    | grep -v Warning | tee "$OUT/fine.txt" | grep '^| liver'
   echo "=== 2. the fused step's breakdown ($(el)s)"
   timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
     2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'

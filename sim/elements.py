@@ -109,6 +109,28 @@ def max_log_stretch(f: wp.mat33) -> float:
 
 
 @wp.func
+def max_stretch_squared_estimate(f: wp.mat33) -> float:
+    """sigma_max^2 of F (the largest eigenvalue of C = F^T F) by ``max_log_stretch``'s closed form in float32: a
+    screening estimate, cheap beside the float64 original. Its error is at most p = |dev C| / sqrt(6) (the root lies
+    in [q + p, q + 2 p] whatever the trigonometric part gives) and about 1e-3 p near a repeated largest eigenvalue,
+    where acos amplifies the rounding of r (``sim.peaks.SCREEN_MARGIN`` covers it)."""
+    c = wp.transpose(f) @ f
+    q = (c[0, 0] + c[1, 1] + c[2, 2]) / 3.0
+    p1 = c[0, 1] * c[0, 1] + c[0, 2] * c[0, 2] + c[1, 2] * c[1, 2]
+    d0 = c[0, 0] - q
+    d1 = c[1, 1] - q
+    d2 = c[2, 2] - q
+    p2 = d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1
+    lam = q
+    if p2 > 1.0e-20 * q * q:
+        p = wp.sqrt(p2 / 6.0)
+        b = (c - wp.identity(n=3, dtype=float) * q) * (1.0 / p)
+        r = wp.clamp(0.5 * wp.determinant(b), -1.0, 1.0)
+        lam = q + 2.0 * p * wp.cos(wp.acos(r) / 3.0)
+    return lam
+
+
+@wp.func
 def elastic_corner_forces(f: wp.mat33, r: wp.mat33, rest_inv: wp.mat33, volume: float, mu: float, lam: float):
     """Elastic forces (N) on corners 1..3 of a tet from the first Piola stress of eq. (4),
     P = 2 mu (F - R) + lambda (det F - 1) cof(F): f_i = -V P Dm^-T e_i; corner 0 gets -(f_1 + f_2 + f_3)."""

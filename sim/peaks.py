@@ -14,7 +14,11 @@ world. Here block ``w`` owns world ``w`` (``wp.launch_tiled``, ``w, lane = wp.ti
 
 1. the lanes split the monitored tets (a compact list: unmonitored tets cost nothing, and the lanes of
    a warp read consecutive entries) and keep a running max of ``elements.max_log_stretch`` (closed form,
-   no SVD), reduced with ``wp.tile_max``;
+   no SVD, float64), reduced with ``wp.tile_max``. Screened (``WorldPeaks(screen=True)``, the CUDA default): a
+   first pass takes the block's max of the float32 estimate ``elements.max_stretch_squared_estimate``, and only
+   the tets whose estimate comes within ``SCREEN_MARGIN`` of it get the float64 value. The tet of the largest
+   exact value always does (the estimate's error is far below the margin), so the peak is the unscreened one
+   (tests/test_peaks.py checks it) at a few float64 evaluations per world instead of one per monitored tet;
 2. only tets with a grasped corner contribute to F_g, so the host lists once per model the
    (gripper, tet) pairs with a vec4 of corner weights (how often each corner is grasped by g, 0 or 1
    unless a grasp is listed twice); per gripper the lanes split its pairs, each sums its weighted
@@ -31,10 +35,20 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.elements import deformation_gradient, elastic_corner_forces, max_log_stretch, polar_rotation, tet_lame
+from sim.elements import (
+    deformation_gradient,
+    elastic_corner_forces,
+    max_log_stretch,
+    max_stretch_squared_estimate,
+    polar_rotation,
+    tet_lame,
+)
 
 wp.set_module_options({"enable_backward": False})
 
+# screening: a tet gets the float64 strain if its float32 estimate of sigma_max^2 is within this fraction of
+# (1 + the block's largest estimate); the estimate's error is about 1e-3 p (p <= sigma_max^2), 10x and more below
+SCREEN_MARGIN = wp.constant(0.01)
 DEFAULT_CUDA_BLOCK_DIM = 128  # liver: 1080 monitored tets -> 9 strains per lane; M = 300 blocks fit one wave
 
 
@@ -44,6 +58,14 @@ def tet_log_strain(w: int, t: int, tets: wp.array2d(dtype=int), rest_inv: wp.arr
     """ln(sigma_max) of tet ``t`` in world ``w`` (as ``tet_strain_and_forces``)."""
     f = deformation_gradient(x[w, tets[t, 0]], x[w, tets[t, 1]], x[w, tets[t, 2]], x[w, tets[t, 3]], rest_inv[t])
     return max_log_stretch(f)
+
+
+@wp.func
+def tet_stretch_squared_estimate(w: int, t: int, tets: wp.array2d(dtype=int), rest_inv: wp.array(dtype=wp.mat33),
+                                 x: wp.array2d(dtype=wp.vec3)) -> float:  # fmt: skip
+    """sigma_max^2 of tet ``t`` in world ``w``, the float32 screening estimate."""
+    f = deformation_gradient(x[w, tets[t, 0]], x[w, tets[t, 1]], x[w, tets[t, 2]], x[w, tets[t, 3]], rest_inv[t])
+    return max_stretch_squared_estimate(f)
 
 
 @wp.func
@@ -78,6 +100,7 @@ class PeakInputs:
     computed (the fused step without peaks)."""
 
     on: int
+    screen: int  # 1: the float64 strain only where the float32 estimate comes near the block's largest
     tets: wp.array2d(dtype=int)
     rest_inv: wp.array(dtype=wp.mat33)
     volume: wp.array(dtype=float)
@@ -101,8 +124,18 @@ def block_peaks(w: int, lane: int, nb: int, p: PeakInputs, x: wp.array2d(dtype=w
     """Write peak_strain[w] and peak_force[w] (N) of positions ``x`` (see the module docstring), computed by the
     ``nb`` lanes of world ``w``'s block. All lanes must call it (it holds block reductions), with ``p.on`` != 0."""
     s = p.strain_floor
-    for j in range(lane, p.num_monitored, nb):
-        s = wp.max(s, tet_log_strain(w, p.monitored_tets[j], p.tets, p.rest_inv, x))
+    if p.screen != 0:
+        est = wp.float32(0.0)  # sigma^2 >= 0
+        for j in range(lane, p.num_monitored, nb):
+            est = wp.max(est, tet_stretch_squared_estimate(w, p.monitored_tets[j], p.tets, p.rest_inv, x))
+        near = wp.tile_max(wp.tile(est))[0] * (1.0 - SCREEN_MARGIN) - SCREEN_MARGIN
+        for j in range(lane, p.num_monitored, nb):
+            tet = p.monitored_tets[j]
+            if not (tet_stretch_squared_estimate(w, tet, p.tets, p.rest_inv, x) < near):  # (NaN: the exact path)
+                s = wp.max(s, tet_log_strain(w, tet, p.tets, p.rest_inv, x))
+    else:
+        for j in range(lane, p.num_monitored, nb):
+            s = wp.max(s, tet_log_strain(w, p.monitored_tets[j], p.tets, p.rest_inv, x))
     s_max = wp.tile_max(wp.tile(s))[0]
     f_max = wp.float32(0.0)  # world_peaks starts from 0 N too
     for g in range(p.num_grippers):
@@ -160,10 +193,18 @@ class WorldPeaks:
     Args:
         model: the scene (its ``tets_np``, grasps, node masses, gravity and monitored tets are read here).
         block_dim: lanes per world (default ``default_block_dim``).
+        screen: the float64 strain only for the tets whose float32 estimate comes near the world's largest (the
+            same peak, fewer float64 evaluations; module docstring); None: ``WorldPeaks.SCREEN`` (None: on CUDA).
     """
 
-    def __init__(self, model, block_dim: int | None = None) -> None:
+    # the default of ``screen``; None: on CUDA only (on the 2-core x86 CPU float64 is as cheap as float32, and the
+    # second pass made the liver's peaks 17-35 % slower). A benchmark's switch: bench_mppi --peaks-unscreened
+    SCREEN: bool | None = None
+
+    def __init__(self, model, block_dim: int | None = None, screen: bool | None = None) -> None:
         self.model = model
+        default = wp.get_device(model.device).is_cuda if self.SCREEN is None else self.SCREEN
+        self.screen = default if screen is None else bool(screen)
         dev = model.device
         self.block_dim = int(block_dim) if block_dim else default_block_dim(dev)
         monitored = np.flatnonzero(np.asarray(model.tet_strain_monitored_np) > 0).astype(np.int32)
@@ -195,6 +236,7 @@ class WorldPeaks:
             m = self.model
             p = PeakInputs()
             p.on = 1
+            p.screen = int(self.screen)
             p.tets, p.rest_inv, p.volume = m.tets, m.tet_rest_inv, m.tet_volume
             p.stiffness_scale, p.youngs, p.poisson = m.tet_stiffness_scale, m.youngs_modulus, m.poisson_ratio
             p.monitored_tets, p.num_monitored, p.strain_floor = self._monitored, self.num_monitored, self.strain_floor
@@ -220,6 +262,7 @@ def no_peaks(device) -> PeakInputs:
     if key not in _NO_PEAKS:
         p = PeakInputs()
         p.on = 0
+        p.screen = 0
         z = lambda dtype, shape=1: wp.zeros(shape, dtype=dtype, device=device)
         p.tets, p.rest_inv, p.volume = z(int, (1, 4)), z(wp.mat33), z(float)
         p.stiffness_scale, p.youngs, p.poisson = z(float), z(float), z(float)

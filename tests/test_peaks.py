@@ -242,3 +242,47 @@ def test_fused_step_epilogue_writes_the_world_peaks_on_cuda(scene):
     assert len(set(np.round(s_ref, 6))) == WORLDS and np.all(f_ref > 0.0)
     np.testing.assert_allclose(s, s_ref, rtol=1e-5, atol=1e-6)  # fast math in the step's kernel, not in world_peaks
     np.testing.assert_allclose(f, f_ref, rtol=1e-4, atol=1e-4 * f_ref.max())
+
+
+def _screened_and_not(scene: str, device: str):
+    """(strain, force) peaks of WorldPeaks with and without screening, on deformed worlds and world 0 stretched by
+    1.1 in x and y and 0.8 in z (the same largest stretch, twice, in every tet: every tet is a candidate)."""
+    from sim.peaks import WorldPeaks
+
+    model = make_scene(scene).build(device)
+    _, state = _deformed(model)
+    x = state.positions.numpy()
+    x[0] = model.rest_positions_np * np.array([1.1, 1.1, 0.8], np.float32)
+    state.positions.assign(x)
+    out = {}
+    for screen in (True, False):
+        s = wp.full(WORLDS, 123.0, dtype=float, device=device)
+        f = wp.full(WORLDS, 123.0, dtype=float, device=device)
+        WorldPeaks(model, screen=screen).launch(state.positions, s, f)
+        out[screen] = (s.numpy(), f.numpy())
+    assert len(set(np.round(out[False][0], 6))) == WORLDS
+    assert abs(out[False][0][0] - np.log(1.1)) < 1e-4
+    return out
+
+
+@pytest.mark.parametrize("scene", ["liver", "triangulation"])
+@pytest.mark.parametrize("blocks", [False, True], ids=["one_lane", "cpu_blocks"])
+def test_screened_strain_peaks_are_the_unscreened_ones(scene, blocks):
+    """WorldPeaks' screening (the float64 strain only near the float32 estimate's maximum) returns the peak of the
+    full pass bit for bit."""
+    old = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = blocks
+    try:
+        out = _screened_and_not(scene, "cpu")
+    finally:
+        wp.config.enable_cpu_blocks = old
+    np.testing.assert_array_equal(out[True][0], out[False][0])
+    np.testing.assert_array_equal(out[True][1], out[False][1])
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("scene", ["liver", "liver-fine"])
+def test_screened_strain_peaks_are_the_unscreened_ones_on_cuda(scene):
+    out = _screened_and_not(scene, "cuda:0")
+    np.testing.assert_array_equal(out[True][0], out[False][0])
+    np.testing.assert_array_equal(out[True][1], out[False][1])

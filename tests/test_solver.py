@@ -137,3 +137,31 @@ def test_polar_rotation_matches_svd_rotation():
     assert err[n // 4 : n // 2].max() < 5e-5, f"Newton polar off by {err[n // 4 : n // 2].max():.1e} in [0.5, 2]"
     assert err[n // 2 :].max() < 2e-6, f"Newton polar off by {err[n // 2 :].max():.1e} in [0.67, 1.5]"
     assert np.quantile(err[: n // 4], 0.99) < 1e-3, "SVD branch (inverted elements) off"
+
+
+@wp.kernel
+def _stretch_estimate_kernel(f: wp.array(dtype=wp.mat33), e: wp.array(dtype=float)):
+    i = wp.tid()
+    e[i] = elements.max_stretch_squared_estimate(f[i])
+
+
+def test_the_screening_estimate_of_sigma_max_squared_is_well_inside_its_margin():
+    """The float32 estimate that screens the rollout's strain peaks (sim/peaks.py) against a float64 SVD, on the
+    cases of the test above (two equal largest stretches the worst): its error must stay far below SCREEN_MARGIN,
+    or a tet of the largest strain could be screened out."""
+    from sim.peaks import SCREEN_MARGIN
+
+    rng = np.random.default_rng(2)
+    n = 4000
+    stretch = rng.uniform(0.5, 2.0, size=(n, 3))
+    stretch[: n // 8, 2] *= -1.0
+    stretch[n // 8 : n // 4] = 1.0 + rng.normal(0.0, 1e-4, size=(n // 8, 3))
+    stretch[n // 4 : n // 4 + 200, :2] = rng.uniform(0.7, 2.0, size=(200, 1))  # two equal largest stretches
+    stretch[n // 4 + 200 : n // 4 + 400, 1] = stretch[n // 4 + 200 : n // 4 + 400, 0] * (1 + 1e-5)  # nearly equal
+    f = _random_rotations(rng, n) @ (stretch[:, :, None] * _random_rotations(rng, n))
+    ref = np.linalg.svd(f, compute_uv=False)[:, 0] ** 2
+    e = wp.zeros(n, dtype=float, device="cpu")
+    wp.launch(_stretch_estimate_kernel, dim=n, inputs=[wp.array(f.astype(np.float32), dtype=wp.mat33), e],
+              device="cpu")  # fmt: skip
+    rel = np.abs(e.numpy() - ref) / (1.0 + ref)
+    assert rel.max() < 0.05 * float(SCREEN_MARGIN), f"estimate off by {rel.max():.1e} of (1 + sigma^2)"
