@@ -1,10 +1,11 @@
 """Grasp-point selection on the batched simulator: score candidate grasps by a short plan toward the goals.
 
-Candidates (``candidate_points``, ``control.grasp_candidates``) are nodes of the reachable tissue surface: surface
-nodes of the manipulated body that face up or sideways (not its underside), are not clamped, tied to a support or
-next to a clamp, and keep ``target_clearance`` from every target (by default the grasp radius: a jaw on the target
-would hold the very tissue to be positioned and hide it); a farthest-point sample of them, plus the scenario's own
-grasp.
+Candidates (``candidate_points``, ``control.grasp_candidates``) are points of the reachable tissue surface: vertices of
+the display surface (where the scenarios' own grasps lie; a gripper there holds the nodes within the grasp radius)
+whose nearest node is a surface node of the manipulated body that faces up or sideways (not its underside), is not
+clamped, tied to a support or next to a clamp, and that keep ``target_clearance`` from every target (by default the
+grasp radius: a jaw on the target would hold the very tissue to be positioned and hide it); a farthest-point sample
+of them, plus the scenario's own grasp.
 
 Scoring (``GraspSelector.score``): every candidate grasp set (one point per gripper) is one copy of the tissue
 in a replica model (``control.replicas``), all copies simulated in one batch with the predictor's material and
@@ -390,7 +391,7 @@ class GraspSelector:
             raise ValueError(f"grippers {grippers} must name some of the scene's grippers 0..{G - 1}")
         sets = [self.preselected]
         for g in free:
-            for p in cand:
+            for p in cand[~np.all(np.isclose(cand, self.preselected[g], rtol=0.0, atol=1e-9), axis=1)]:  # once
                 s = self.preselected.copy()
                 s[g] = p
                 sets.append(s)

@@ -35,11 +35,14 @@ def test_candidates_lie_on_the_reachable_surface_away_from_clamps_ties_and_targe
     pts = candidate_points(liver, 40, target)
     assert pts.shape == (40, 3)
     nodes = liver.mesh.nodes
-    idx = np.array([int(np.argmin(np.linalg.norm(nodes - p, axis=1))) for p in pts])
-    np.testing.assert_array_equal(nodes[idx], pts)  # surface nodes themselves
-    assert set(idx) <= set(surface_nodes(liver.mesh.tets)) & set(liver.tissue_nodes)
+    v = liver.surface_vertices
+    assert all(np.linalg.norm(v - p, axis=1).min() == 0.0 for p in pts)  # display-surface vertices themselves
+    held = [liver.grasped_nodes(p) for p in pts]
+    assert sum(len(h) > 1 for h in held) > 30  # between the 16 mm grid's nodes: a jaw of several nodes
+    near = np.array([h[np.argmin(np.linalg.norm(nodes[h] - p, axis=1))] for h, p in zip(held, pts, strict=True)])
+    assert set(near) <= set(surface_nodes(liver.mesh.tets)) & set(liver.tissue_nodes)
     tied = set(np.asarray(liver.attachments.nodes_a).ravel()) | set(np.asarray(liver.attachments.nodes_b).ravel())
-    assert not set(idx) & (tied | set(liver.fixed))
+    assert not set(near) & set(liver.fixed) and not set(np.concatenate(held)) & tied
     assert np.linalg.norm(pts - target, axis=1).min() >= liver.grasp_radius
     assert np.min(np.linalg.norm(pts[:, None] - nodes[liver.fixed][None], axis=2)) > liver.grasp_radius
     assert len(np.unique(pts, axis=0)) == 40
