@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from control.grasp import GraspConfig, GraspSelector, candidate_points
+from control.grasp import GraspConfig, GraspScore, GraspSelector, candidate_points
 from control.runner import build_scenario
 from control.scenario import parse_scenario
 from sim import make_scene
@@ -68,6 +68,26 @@ def test_the_score_of_one_set_does_not_depend_on_the_batch(sideways):
     alone = sel.score(coarse.points[None])[0]
     assert alone.score == pytest.approx(coarse.score, rel=1e-4)
     np.testing.assert_allclose(alone.final_error, coarse.final_error, atol=1e-6)
+
+
+def test_with_no_set_predicted_to_reach_the_preselected_grasp_stays_first_unless_another_is_clearly_better(sideways):
+    scene, task, sel, _ = sideways
+    assert sel.config.keep_margin == 0.5
+
+    def score(e_mm, pre=False, reached=False, strain=0.1):
+        return GraspScore(points=np.zeros((1, 3)), final_error=np.array([e_mm * 1e-3]), peak_strain=strain,
+                          peak_force=1.0, reached=reached, score=e_mm, displacement=np.zeros((1, 3)),
+                          preselected=pre)  # fmt: skip
+
+    pre = score(9.31, pre=True)
+    best = score(6.62)
+    assert [s is pre for s in sel._keep_preselected([best, pre])] == [True, False]  # 0.71 x: not clearly better
+    best = score(4.5)
+    assert sel._keep_preselected([best, pre])[0] is best  # under half its error
+    reached = score(2.0, reached=True)
+    assert sel._keep_preselected([reached, pre])[0] is reached
+    unsafe = score(9.31, pre=True, strain=1.1 * task.strain_limit)  # predicted over a limit: no reason to keep it
+    assert sel._keep_preselected([score(6.62), unsafe])[0] is not unsafe
 
 
 def test_two_grippers_are_chosen_in_pairs():

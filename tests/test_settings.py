@@ -32,7 +32,7 @@ def test_schema_is_the_config_fields_with_a_section():
                   "settle_steps", "probe_mm", "damping",
                   "stop_fraction", "strain_weight", "force_weight", "pair_top", "rate_limit_mm", "substeps",
                   "iterations", "youngs_modulus", "max_copies", "gravity", "refine", "refine_substeps",
-                  "refine_iterations"},
+                  "refine_iterations", "keep_margin"},
     }  # fmt: skip
     # every key is a described field of one config class, and its default passes its own check
     for table in SCHEMA.values():
