@@ -23,7 +23,7 @@ source bench/gpu_env.sh
 if [[ $DEV != cpu ]]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_app/*.whl \
     2>/dev/null || true
-  LANES=(96 112 128 144 160 192); M=300; BM=300; APP=(--minutes 10 --fast-minutes 1 --fast-switch-ms 0 1)
+  LANES=(96 112 128 144 160 192); M=300; BM=300; APP=(--minutes "${APP_MIN:-10}" --fast-minutes "${APP_FAST_MIN:-1}" --fast-switch-ms 0 1)
   BD=(--scenes liver/auto liver-fine/auto --schedules fused_shared_fast fused_shared_fast:128 --rollouts 300)
   GR=(--fine --scenarios liver_1 liver_4 --repeats 1); END_S=${END_S:-575}; COLLECT_S=${COLLECT_S:-560}
 else
