@@ -9,6 +9,7 @@
 #   phases (issue 14's 2 s); then (4) starts the web app on CUDA in a process session of its own (setsid: it outlives
 #   the call) for 10 minutes of real-time autonomy and 2 x 1 minute as fast as possible (at the app's GIL switch
 #   interval, then at 1 ms), and follows its log until the call's END_S.
+# APP_INLINE=1 runs the app in the bench call instead, for APP_MIN minutes (within END_S).
 # collect: waits for the app to finish (at most COLLECT_S), then copies its log and samples to $OUT.
 # $OUT: coarse.txt, breakdown.txt/.json, grasp.txt, app.log, app_cuda.json (call 2; a partial copy in call 1).
 # Dry run on the CPU: GPU10_DEVICE=cpu OUT=/tmp/g10 bash bench/gpu_session10.sh bench; ... collect
@@ -59,8 +60,16 @@ if [[ $MODE == bench ]]; then
   echo "=== 3. grasp selection on liver-fine, its phases ($(el)s)"
   timeout --signal=INT --kill-after=10 120 python3 -m bench.bench_grasp --device "$DEV" "${GR[@]}" 2>&1 \
     | grep -v Warning | tee "$OUT/grasp.txt" | tail -n 10
-  echo "=== 4. the app on $DEV, in a session of its own ($(el)s)"
   rm -rf "$APP_DIR"; mkdir -p "$APP_DIR"
+  if [[ ${APP_INLINE:-0} == 1 ]]; then  # a short app run in this call (too little device time for 10 minutes)
+    echo "=== 4. the app on $DEV, in this call, until ${END_S}s ($(el)s)"
+    timeout --signal=INT --kill-after=15 "$(( END_S - $(el) ))" python3 -m bench.app_cuda --device "$DEV" "${APP[@]}" \
+      --out "$APP_DIR/app_cuda.json" > "$APP_DIR/app.log" 2>&1 < /dev/null
+    grep -v Warning "$APP_DIR/app.log" | tail -n 14
+    cp "$APP_DIR/app.log" "$APP_DIR/app_cuda.json" "$OUT/" 2>/dev/null || true
+    echo "=== done ($(el)s)"; exit 0
+  fi
+  echo "=== 4. the app on $DEV, in a session of its own ($(el)s)"
   setsid nohup python3 -m bench.app_cuda --device "$DEV" "${APP[@]}" --out "$APP_DIR/app_cuda.json" \
     > "$APP_DIR/app.log" 2>&1 < /dev/null &
   echo $! > "$APP_DIR/pid"
