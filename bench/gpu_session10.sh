@@ -27,6 +27,10 @@ if [[ $DEV != cpu ]]; then
   LANES=(96 112 128 144 160 192); M=300; BM=300; APP=(--minutes "${APP_MIN:-10}" --fast-minutes "${APP_FAST_MIN:-1}" --fast-switch-ms 0 1)
   BD=(--scenes liver/auto liver-fine/auto --schedules fused_shared_fast fused_shared_fast:128 --rollouts 300)
   GR=(--fine --scenarios liver_1 liver_4 --repeats 1); END_S=${END_S:-575}; COLLECT_S=${COLLECT_S:-560}
+  if [[ ${BRIEF:-0} == 1 ]]; then  # little device time: fewer rows
+    LANES=(128 160); BD=(--scenes liver/auto liver-fine/auto --schedules fused_shared_fast --rollouts 300 --reps 15)
+    GR=(--fine --scenarios liver_1 --repeats 1)
+  fi
 else
   LANES=(); M=2; BM=2; APP=(--minutes 0.3 --fast-minutes 0.2 --fast-switch-ms 0 1 --sample-s 5 --settle-s 5)
   BD=(--scenes patch --schedules serial --rollouts 2 --reps 1)
@@ -45,7 +49,7 @@ if [[ $MODE == bench ]]; then
   SCH=(); for b in "${LANES[@]}"; do SCH+=("fused_shared_fast:$b"); done
   [[ $DEV != cpu ]] && SCH+=(fused_shared_fast) || SCH=(serial)
   timeout --kill-after=10 150 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto --schedules "${SCH[@]}" \
-    --modes mppi sim --rollouts "$M" --out "$OUT/coarse.json" 2>&1 | grep -v Warning | tee "$OUT/coarse.txt" | grep '^| liver'
+    --modes mppi $([[ ${BRIEF:-0} == 1 ]] || echo sim) --rollouts "$M" --out "$OUT/coarse.json" 2>&1 | grep -v Warning | tee "$OUT/coarse.txt" | grep '^| liver'
   echo "=== 1b. the same with every monitored tet's strain in float64 (session 9's peaks) ($(el)s)"
   [[ $DEV != cpu ]] && SCH2=(fused_shared_fast:128 fused_shared_fast) || SCH2=(serial)
   timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto liver-fine/auto \
