@@ -44,12 +44,10 @@ def rollout_time(label: str, M: int, device: str, schedule: str, reps: int, hori
     """Median s of one replay of the predictor's rollout (reset + ``horizon`` steps, one CUDA graph on CUDA);
     ``peaks``: none | in_step (the fused step's epilogue, screened) | in_step_unscreened (every monitored tet's
     strain in float64, session 9's) | apart (a launch of their own per step)."""
-    import statistics
-    import time
-
     import warp as wp
 
     from bench.bench_mppi import bench_scene, configure
+    from bench.step_breakdown import _timed_graph
     from sim.peaks import WorldPeaks
     from sim.solver import XPBDSolver, reset_worlds
     from sim.types import make_control, make_state
@@ -69,21 +67,7 @@ def rollout_time(label: str, M: int, device: str, schedule: str, reps: int, hori
             if peaks == "apart":
                 lists.launch(state.positions, s, f)
 
-    rollout()
-    wp.synchronize_device(device)
-    run = rollout
-    if wp.get_device(device).is_cuda:
-        with wp.ScopedCapture(device=device) as cap:
-            rollout()
-        run = lambda: wp.capture_launch(cap.graph)
-        run()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        run()
-        wp.synchronize_device(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return _timed_graph(device, rollout, reps)
 
 
 PEAKS = ("in_step", "in_step_unscreened", "apart")  # timed at MPPIConfig.gpu()'s 1 x 2 against no peaks
