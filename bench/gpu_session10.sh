@@ -28,7 +28,7 @@ if [[ $DEV != cpu ]]; then
   BD=(--scenes liver/auto liver-fine/auto --schedules fused_shared_fast fused_shared_fast:128 --rollouts 300)
   GR=(--fine --scenarios liver_1 liver_4 --repeats 1); END_S=${END_S:-575}; COLLECT_S=${COLLECT_S:-560}
   if [[ ${BRIEF:-0} == 1 ]]; then  # little device time: fewer rows
-    LANES=(128 160); BD=(--scenes liver/auto liver-fine/auto --schedules fused_shared_fast --rollouts 300 --reps 15)
+    LANES=(128); BD=(--scenes liver/auto liver-fine/auto --schedules fused_shared_fast --rollouts 300 --reps 15)
     GR=(--fine --scenarios liver_1 --repeats 1)
   fi
 else
@@ -38,13 +38,6 @@ else
   export PYTHONPATH=$PWD
 fi
 if [[ $MODE == bench ]]; then
-  if [[ $DEV != cpu ]]; then
-    echo "=== 0. CUDA tests: the screened strain peaks, the fused step's epilogue ($(el)s)"
-    timeout --kill-after=10 120 python3 -m pytest -q -p no:cacheprovider -rs \
-      "tests/test_peaks.py::test_screened_strain_peaks_are_the_unscreened_ones_on_cuda" \
-      "tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda" \
-      "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda" 2>&1 | tee "$OUT/pytest.txt" | tail -n 4
-  fi
   echo "=== 1. coarse liver, M = $M: lanes per world ($(el)s)"
   SCH=(); for b in "${LANES[@]}"; do SCH+=("fused_shared_fast:$b"); done
   [[ $DEV != cpu ]] && SCH+=(fused_shared_fast) || SCH=(serial)
@@ -58,6 +51,13 @@ if [[ $MODE == bench ]]; then
   timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver-fine/auto \
     --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --out "$OUT/fine.json" 2>&1 \
     | grep -v Warning | tee "$OUT/fine.txt" | grep '^| liver'
+  if [[ $DEV != cpu ]]; then
+    echo "=== 0. CUDA tests: the screened strain peaks, the fused step's epilogue ($(el)s)"
+    timeout --kill-after=10 120 python3 -m pytest -q -p no:cacheprovider -rs \
+      "tests/test_peaks.py::test_screened_strain_peaks_are_the_unscreened_ones_on_cuda" \
+      "tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda" \
+      "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda" 2>&1 | tee "$OUT/pytest.txt" | tail -n 4
+  fi
   echo "=== 2. the fused step's breakdown ($(el)s)"
   timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
     2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'
