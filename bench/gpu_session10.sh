@@ -64,6 +64,7 @@ if [[ $MODE == bench ]]; then
   echo "=== 3. grasp selection on liver-fine, its phases ($(el)s)"
   timeout --signal=INT --kill-after=10 120 python3 -m bench.bench_grasp --device "$DEV" "${GR[@]}" 2>&1 \
     | grep -v Warning | tee "$OUT/grasp.txt" | tail -n 10
+  if [[ ${APP_MIN:-10} == 0 ]]; then echo "=== done, no app run ($(el)s)"; exit 0; fi
   rm -rf "$APP_DIR"; mkdir -p "$APP_DIR"
   if [[ ${APP_INLINE:-0} == 1 ]]; then  # a short app run in this call (too little device time for 10 minutes)
     echo "=== 4. the app on $DEV, in this call, until ${END_S}s ($(el)s)"
