@@ -56,13 +56,16 @@ wp.set_module_options({"enable_backward": False})
 class GraspConfig:
     """Grasp-selection settings (SI units); each field's unit, bounds and meaning are its ``setting``
     (``control.settings.describe(GraspConfig)``), checked on construction. ``GraspConfig.gpu()``: 256 candidates,
-    16 refined."""
+    16 refined. Two grippers share the candidate budget (the triangulation took 42-45 s on the 2-core CPU with 32 + 16
+    per gripper, over its 30 s)."""
 
     # fmt: off
     candidates: int = setting(32, "[1, 4096]", section="grasp", label="Grasp candidates", step=1,
-                              help="surface points sampled per gripper (the scenario's own grasp is added)")
+                              help="surface points sampled per selection, split evenly among the grippers whose "
+                                   "grasp may change (the scenario's own grasp is added)")
     local_candidates: int = setting(16, "[0, 4096]", section="grasp", step=1,
-                                    help="more candidates sampled near the targets (within local_radius)")
+                                    help="more candidates sampled near the targets (within local_radius), split "
+                                         "as candidates")
     local_radius: float = setting(0.06, "(0, 1]", unit="m", display="mm", section="grasp",
                                   help="how near a target the local candidates lie")
     target_clearance: float | None = setting(None, "[0, 1]", kind=float, optional=True, unit="m", display="mm",
@@ -110,7 +113,7 @@ class GraspConfig:
 
     @classmethod
     def gpu(cls, **kw) -> GraspConfig:
-        """A GPU's budget: 256 candidates per gripper, the best 16 refined."""
+        """A GPU's budget: 256 + 64 candidates (split among the grippers), the best 16 refined."""
         return cls(**{"candidates": 256, "local_candidates": 64, "refine": 16, **kw})
 
     @classmethod
@@ -385,14 +388,16 @@ class GraspSelector:
         cfg = self.config
         t0 = time.perf_counter()
         self._phases: dict[str, float] = {}  # seconds per phase over the batches (models, settle + probe, servo)
-        if candidates is None:
-            candidates = candidate_points(self.scene, cfg.candidates, self.task.rest_points, cfg.target_clearance,
-                                          cfg.local_candidates, cfg.local_radius)  # fmt: skip
-        cand = np.asarray(candidates, float).reshape(-1, 3)
         G = self.G
         free = list(range(G)) if grippers is None else sorted(set(int(g) for g in grippers))
         if not free or not all(0 <= g < G for g in free):
             raise ValueError(f"grippers {grippers} must name some of the scene's grippers 0..{G - 1}")
+        if candidates is None:  # the budget is the selection's: split among the grippers whose grasp may change
+            n = len(free)
+            candidates = candidate_points(self.scene, -(-cfg.candidates // n), self.task.rest_points,
+                                          cfg.target_clearance, -(-cfg.local_candidates // n),
+                                          cfg.local_radius)  # fmt: skip
+        cand = np.asarray(candidates, float).reshape(-1, 3)
         sets = [self.preselected]
         for g in free:
             for p in cand[~np.all(np.isclose(cand, self.preselected[g], rtol=0.0, atol=1e-9), axis=1)]:  # once

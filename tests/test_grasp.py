@@ -98,10 +98,11 @@ def test_two_grippers_are_chosen_in_pairs():
         "safety": {"strain_limit": 0.25, "force_limit_n": 8.0},
     }  # fmt: skip
     scene, plant, task, cfg = build_scenario(parse_scenario(data))
-    config = GraspConfig(candidates=5, local_candidates=0, pair_top=2, substeps=2, iterations=2, plan_steps=6)
+    config = GraspConfig(candidates=10, local_candidates=0, pair_top=2, substeps=2, iterations=2, plan_steps=6)
     ranked = GraspSelector(scene, task, plant.state, config).select()
     assert all(s.points.shape == (2, 3) for s in ranked)
-    assert 1 + 2 * 5 < len(ranked) <= 1 + 2 * 5 + 4  # the preselected pair, each gripper's candidates, 2 x 2 best pairs
+    # the preselected pair, each gripper's candidates (the budget of 10 split in two), the 2 x 2 best pairs
+    assert 1 + 2 * 5 < len(ranked) <= 1 + 2 * 5 + 4
     pairs = [
         s for s in ranked if not any(np.allclose(p, q) for p, q in zip(s.points, scene.gripper_points, strict=True))
     ]
