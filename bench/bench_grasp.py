@@ -35,7 +35,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--scenarios", nargs="+", default=LIVER)
-    ap.add_argument("--candidates", type=int, default=None, help="per gripper (default: GraspConfig.for_device)")
+    ap.add_argument(
+        "--candidates",
+        type=int,
+        default=None,
+        help="per selection, split among the grippers (default: GraspConfig.for_device)",
+    )
     ap.add_argument("--substeps", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=3)
