@@ -350,6 +350,10 @@ class Session:
         self._step_diagnostics = None
         try:
             self._apply_requests()
+            if self._mode == "autonomy" and self._autonomy_fresh and self._dirty:
+                # a hand-over: show it before the first iteration, which builds the controller and probes the
+                # reach (seconds; tens of them on a cold kernel cache)
+                self._publish(None)
             if self._mode == "autonomy":
                 cmd = self._autonomy_step()
             elif self.stepping:
