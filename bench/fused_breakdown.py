@@ -39,20 +39,20 @@ def fit(times: dict[tuple[int, int], float], horizon: int) -> tuple[float, float
     return float(a), float(b), float(c), float(np.max(np.abs(A @ np.array([a, b, c]) - y) / y))
 
 
-def rollout_time(label: str, M: int, device: str, schedule: str, reps: int, horizon: int, substeps: int,
-                 iterations: int, peaks: str = "none") -> float:  # fmt: skip
-    """Median s of one replay of the predictor's rollout (reset + ``horizon`` steps, one CUDA graph on CUDA);
-    ``peaks``: none | in_step (the fused step's epilogue, screened) | in_step_unscreened (every monitored tet's
-    strain in float64, session 9's) | apart (a launch of their own per step)."""
+def rollout_time(model, M: int, schedule: str, reps: int, horizon: int, substeps: int, iterations: int,
+                 peaks: str = "none") -> float:  # fmt: skip
+    """Median s of one replay of the predictor's rollout of ``model`` (M worlds: reset + ``horizon`` steps, one CUDA
+    graph on CUDA); ``peaks``: none | in_step (the fused step's epilogue, screened) | in_step_unscreened (every
+    monitored tet's strain in float64, session 9's) | apart (a launch of their own per step)."""
     import warp as wp
 
-    from bench.bench_mppi import bench_scene, configure
+    from bench.bench_mppi import configure
     from bench.step_breakdown import _timed_graph
     from sim.peaks import WorldPeaks
     from sim.solver import XPBDSolver, reset_worlds
     from sim.types import make_control, make_state
 
-    model = bench_scene(label, M).build(device=device)
+    device = model.device
     solver = XPBDSolver(model, substeps=substeps, iterations=iterations)
     configure(solver, schedule)
     plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)
@@ -76,16 +76,16 @@ PEAKS = ("in_step", "in_step_unscreened", "apart")  # timed at MPPIConfig.gpu()'
 def breakdown(label: str, M: int, device: str, schedule: str, reps: int, horizon: int) -> dict:
     from bench.bench_mppi import bench_scene
 
-    model = bench_scene(label, M).build(device="cpu")
+    model = bench_scene(label, M).build(device=device)  # once: every setting's solver shares it
     colours = len(model.tet_colour_offsets) - 1
     contact = int(np.isfinite(model.support_height))
     largest = int((np.diff(model.tet_colour_offsets) + np.diff(model.attach_colour_offsets)).max(initial=1))
     times = {}
     for sub, it in SETTINGS:
-        times[(sub, it)] = rollout_time(label, M, device, schedule, reps, horizon, sub, it)
+        times[(sub, it)] = rollout_time(model, M, schedule, reps, horizon, sub, it)
         print(f"fused_breakdown: {label} M={M} {schedule} {sub}x{it}: {times[(sub, it)] * 1e3:.3f} ms",
               file=sys.stderr, flush=True)  # fmt: skip
-    peaks = {k: rollout_time(label, M, device, schedule, reps, horizon, 1, 2, k) - times[(1, 2)] for k in PEAKS}
+    peaks = {k: rollout_time(model, M, schedule, reps, horizon, 1, 2, k) - times[(1, 2)] for k in PEAKS}
     a, b, c, resid = fit(times, horizon)
     return {"scene": label, "M": M, "schedule": schedule, "colours": colours, "contact": contact,
             "largest_colour": largest, "horizon": horizon, "times_s": {f"{s}x{i}": t for (s, i), t in times.items()},

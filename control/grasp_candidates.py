@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.mesh import surface_nodes
 from sim.scenes import Scene
 
 
@@ -26,14 +25,10 @@ def candidate_points(scene: Scene, count: int, targets: np.ndarray | None = None
     (a grasp near what is to move is the likeliest to move it); see the module docstring for what counts as
     reachable. ``targets`` (P, 3) m."""
     nodes = scene.mesh.nodes
-    tets = scene.mesh.tets
-    surf = surface_nodes(tets)
-    if scene.tissue_nodes is not None:
-        surf = np.intersect1d(surf, scene.tissue_nodes)
-    graspable = np.setdiff1d(surf, scene.fixed)  # the nodes a gripper may hold (Scene.grasped_nodes)
+    graspable = scene.graspable_nodes  # the nodes a gripper may hold (Scene.grasped_nodes)
     att = scene.attachments
     tied = np.unique(np.concatenate([np.asarray(att.nodes_a).ravel(), np.asarray(att.nodes_b).ravel()])).astype(int)
-    surf = np.setdiff1d(surf, np.concatenate([scene.fixed, tied]))
+    surf = np.setdiff1d(graspable, tied)
     if len(scene.fixed):
         d_fixed = np.min(np.linalg.norm(nodes[surf][:, None] - nodes[scene.fixed][None], axis=2), axis=1)
         surf = surf[d_fixed > 1.5 * scene.grasp_radius]

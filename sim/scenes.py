@@ -84,6 +84,11 @@ class Scene:
             self._graspable = np.intersect1d(self._graspable, self.tissue_nodes)
 
     # ------------------------------------------------------------------ grasps
+    @property
+    def graspable_nodes(self) -> np.ndarray:
+        """(K,) int, sorted: the nodes a gripper may hold (surface nodes of the tissue, not clamped)."""
+        return self._graspable
+
     def grasped_nodes(self, point: np.ndarray) -> np.ndarray:
         """Surface nodes grasped by a gripper at ``point`` (m): those within ``grasp_radius``, at least the nearest."""
         cand = self._graspable
