@@ -41,6 +41,8 @@ def main() -> None:
         default=None,
         help="per selection, split among the grippers (default: GraspConfig.for_device)",
     )
+    ap.add_argument("--local-candidates", type=int, default=None, help="near the targets (default: for_device)")
+    ap.add_argument("--refine", type=int, default=None, help="rescored at 10 x 10 (default: for_device)")
     ap.add_argument("--substeps", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=3)
@@ -50,11 +52,12 @@ def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    over = {k: v for k, v in (("candidates", a.candidates), ("substeps", a.substeps), ("iterations", a.iterations))
+    over = {k: v for k, v in (("candidates", a.candidates), ("local_candidates", a.local_candidates),
+                              ("refine", a.refine), ("substeps", a.substeps), ("iterations", a.iterations))
             if v is not None}  # fmt: skip
     table = Table(title=f"grasp selection on {wp.get_device(a.device).name} ({a.device})")
-    for col in ("scenario", "tets", "candidates", "sets", "solver", "first s", "setup s", "select s", "cpu s",
-                "coarse s", "refined s", "models s", "settle+probe s", "servo s", "steps", "best strain",
+    for col in ("scenario", "tets", "candidates", "refined", "sets", "solver", "first s", "setup s", "select s",
+                "cpu s", "coarse s", "refined s", "models s", "settle+probe s", "servo s", "steps", "best strain",
                 "preselected strain", "best reached"):  # fmt: skip
         table.add_column(col, justify="right")
     for name in a.scenarios:
@@ -83,7 +86,8 @@ def main() -> None:
             phases.append([t["coarse_s"], t["select_s"] - t["coarse_s"], t.get("models_s", 0.0),
                            t.get("settle_probe_s", 0.0), t.get("servo_s", 0.0), t.get("servo_steps", 0)])  # fmt: skip
         best, pre = ranked[0], next(s for s in ranked if s.preselected)
-        table.add_row(name, str(scene.mesh.tets.shape[0]), str(config.candidates), str(len(ranked)),
+        table.add_row(name, str(scene.mesh.tets.shape[0]), f"{config.candidates} + {config.local_candidates}",
+                      str(config.refine), str(len(ranked)),
                       f"{config.substeps} x {config.iterations}", f"{first:.2f}", f"{np.median(setups):.2f}",
                       f"{np.median(walls):.2f}", f"{np.median(cpus):.2f}",
                       *(f"{v:.2f}" for v in np.median(phases, axis=0)[:5]), f"{np.median(phases, axis=0)[5]:.0f}",

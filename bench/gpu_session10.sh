@@ -38,6 +38,13 @@ else
   export PYTHONPATH=$PWD
 fi
 if [[ $MODE == bench ]]; then
+  if [[ $DEV != cpu ]]; then
+    echo "=== 0. CUDA tests: the screened strain peaks, the fused step's epilogue ($(el)s)"
+    timeout --kill-after=10 120 python3 -m pytest -q -p no:cacheprovider -rs \
+      "tests/test_peaks.py::test_screened_strain_peaks_are_the_unscreened_ones_on_cuda" \
+      "tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda" \
+      "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda" 2>&1 | tee "$OUT/pytest.txt" | tail -n 4
+  fi
   echo "=== 1. coarse liver, M = $M: lanes per world ($(el)s)"
   SCH=(); for b in "${LANES[@]}"; do SCH+=("fused_shared_fast:$b"); done
   [[ $DEV != cpu ]] && SCH+=(fused_shared_fast) || SCH=(serial)
@@ -51,19 +58,17 @@ if [[ $MODE == bench ]]; then
   timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver-fine/auto \
     --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --out "$OUT/fine.json" 2>&1 \
     | grep -v Warning | tee "$OUT/fine.txt" | grep '^| liver'
-  if [[ $DEV != cpu ]]; then
-    echo "=== 0. CUDA tests: the screened strain peaks, the fused step's epilogue ($(el)s)"
-    timeout --kill-after=10 120 python3 -m pytest -q -p no:cacheprovider -rs \
-      "tests/test_peaks.py::test_screened_strain_peaks_are_the_unscreened_ones_on_cuda" \
-      "tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda" \
-      "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda" 2>&1 | tee "$OUT/pytest.txt" | tail -n 4
+  echo "=== 3. grasp selection on liver-fine, its phases ($(el)s)"
+  timeout --signal=INT --kill-after=10 120 python3 -m bench.bench_grasp --device "$DEV" "${GR[@]}" 2>&1 \
+    | grep -v Warning | tee "$OUT/grasp.txt" | tail -n 10
+  if [[ $DEV != cpu && ${BRIEF:-0} != 1 ]]; then  # a quarter of the GPU budget: what the 2 s would cost
+    timeout --signal=INT --kill-after=10 60 python3 -m bench.bench_grasp --device "$DEV" --fine --scenarios liver_1 \
+      --repeats 1 --candidates 64 --local-candidates 16 --refine 4 2>&1 | grep -v Warning | tee "$OUT/grasp_quarter.txt" \
+      | tail -n 6
   fi
   echo "=== 2. the fused step's breakdown ($(el)s)"
   timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
     2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'
-  echo "=== 3. grasp selection on liver-fine, its phases ($(el)s)"
-  timeout --signal=INT --kill-after=10 120 python3 -m bench.bench_grasp --device "$DEV" "${GR[@]}" 2>&1 \
-    | grep -v Warning | tee "$OUT/grasp.txt" | tail -n 10
   if [[ ${APP_MIN:-10} == 0 ]]; then echo "=== done, no app run ($(el)s)"; exit 0; fi
   rm -rf "$APP_DIR"; mkdir -p "$APP_DIR"
   if [[ ${APP_INLINE:-0} == 1 ]]; then  # a short app run in this call (too little device time for 10 minutes)
