@@ -23,6 +23,9 @@ from control.loop import LoopSettings
 from control.plant import Plant
 from control.task import Task
 
+# the titles of a suggestion's outcome (the app replaces its "scoring..." notification with either)
+SUGGESTED, SUGGEST_FAILED = "Grasps suggested", "Cannot suggest a grasp"
+
 
 def suggest_grasps(plant: Plant, task: Task, settings: LoopSettings, identifier: Identifier | None, version: int,
                    config: GraspConfig | None = None,
@@ -116,9 +119,9 @@ class Assist:
         try:
             view, text = suggest_grasps(plant, task, settings, identifier, self._version, self.config, nominal)
         except ValueError as e:
-            return "Cannot suggest a grasp", str(e), "warning"
+            return SUGGEST_FAILED, str(e), "warning"
         self.grasps = view
-        return "Grasps suggested", text, "info"
+        return SUGGESTED, text, "info"
 
     def take(self, scene: sim.Scene, c: int) -> tuple[sim.Scene | None, str]:
         """``scene`` with the grippers at suggested grasp set ``c`` (an index into ``grasps``) and a line for the

@@ -9,6 +9,7 @@ names which ones the panel shows.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
+from app.assist import SUGGEST_FAILED
 from app.session import Session, Snapshot
 from control.loop import LoopSettings
 from control.task import target_label
@@ -72,6 +74,7 @@ class Panel:
                  on_scene_change=None, on_heatmap=None, on_record=None) -> None:  # fmt: skip
         self.server = server
         self.session = session
+        self._scoring: list = []  # the "scoring candidate grasps..." notifications shown (viser NotificationHandle)
         gui = server.gui
         gui.configure_theme(control_width="large")
         gui.add_markdown(f"**Device:** `{session.device}`")
@@ -178,8 +181,12 @@ class Panel:
         @self.suggest.on_click
         def _(event) -> None:
             ok, msg = session.suggest_grasps()
-            notify(server, "Suggest grasp" if ok else "Cannot suggest a grasp", msg, "info" if ok else "warning",
-                   event.client)  # fmt: skip
+            if not ok:
+                notify(server, SUGGEST_FAILED, msg, "warning", event.client)
+                return
+            with contextlib.suppress(Exception):  # a spinner until the outcome arrives (end_scoring)
+                self._scoring.append(event.client.add_notification("Suggest grasp", msg, loading=True,
+                                                                   auto_close_seconds=300.0))  # fmt: skip
 
         @self.use_best.on_click
         def _(event) -> None:
@@ -269,6 +276,12 @@ class Panel:
             f"max force {snap.max_force_n:.2f} N{over(snap.max_force_n, force_limit)}  \n"
             f"{snap.message}"
         )
+
+    def end_scoring(self) -> None:
+        """Close the "scoring candidate grasps..." spinners (a suggestion's outcome is being shown)."""
+        while self._scoring:
+            with contextlib.suppress(Exception):  # the tab may have gone
+                self._scoring.pop().remove()
 
     def update(self, snap: Snapshot | None) -> None:
         """Status and goal box (sent only when they change), plots (only for a new snapshot)."""

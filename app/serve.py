@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
+from app.assist import SUGGEST_FAILED, SUGGESTED
 from app.cli_settings import keys, parse_sets, set_flag, with_settings_help
 from app.gui import Panel, notify
 from app.scene_view import SceneView
@@ -186,6 +187,8 @@ class App:
                 self.panel.update(snap)
                 self._last_panel = now
         for seq, title, body, level in self.session.notifications_since(self._note_seq):
+            if title in (SUGGESTED, SUGGEST_FAILED) or level == "error":  # the scoring is over
+                self.panel.end_scoring()
             notify(self.server, title, body, level)
             self._note_seq = seq
         if self._serializer is not None:

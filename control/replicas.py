@@ -68,9 +68,19 @@ class CopyGrasp:
 
 def _tile_by_colour(a: np.ndarray, offs: np.ndarray, R: int) -> np.ndarray:
     """(R x len(a), ...): ``a``'s rows in replica order, colour by colour (``offs`` (C + 1,)), each colour's block
-    repeated R times: ``a[tet_src]`` without the gather."""
-    return np.concatenate([np.broadcast_to(a[offs[c] : offs[c + 1]], (R, offs[c + 1] - offs[c], *a.shape[1:]))
-                           .reshape(-1, *a.shape[1:]) for c in range(len(offs) - 1)])  # fmt: skip
+    repeated R times: ``a[tet_src]`` without the gather (broadcast into one preallocated array: concatenating
+    broadcast copies took 4-5x longer, 0.5 s for 320 copies of liver-fine's tets on the 2-core CPU)."""
+    out = np.empty((R * len(a), *a.shape[1:]), a.dtype)
+    for c in range(len(offs) - 1):
+        n = offs[c + 1] - offs[c]
+        out[R * offs[c] : R * offs[c + 1]].reshape(R, n, *a.shape[1:])[...] = a[offs[c] : offs[c + 1]]
+    return out
+
+
+def _per_copy_by_colour(a: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """(R x T,): per-copy values ``a`` (R, T) (base tet order) in replica order: ``a[tet_copy, tet_src]`` as one
+    slice per colour."""
+    return np.concatenate([a[:, offs[c] : offs[c + 1]].ravel() for c in range(len(offs) - 1)])
 
 
 class Replicas:
@@ -125,6 +135,7 @@ class Replicas:
         mon0 = base.tet_strain_monitored_np.astype(bool)
         mon = np.tile(mon0, (R, 1)) if strain_monitored is None else np.asarray(strain_monitored, bool).reshape(R, T)
         self._tet_scale = scale.copy()
+        mon_rep = _per_copy_by_colour(mon, offs)
 
         mass = np.tile(base.node_mass_np, R)
         inv_mass = np.where(mass > 0, 1.0 / np.maximum(mass, 1e-30), 0.0)
@@ -165,8 +176,8 @@ class Replicas:
             tets=i32(tets),
             tet_rest_inv=wp.array(_tile_by_colour(base.tet_rest_inv.numpy(), offs, R), dtype=wp.mat33, device=d),
             tet_volume=f32(_tile_by_colour(base.tet_volume.numpy(), offs, R)),
-            tet_stiffness_scale=f32(scale[tet_copy, tet_src]),
-            tet_strain_monitored=f32(mon[tet_copy, tet_src]),
+            tet_stiffness_scale=f32(_per_copy_by_colour(scale, offs)),
+            tet_strain_monitored=f32(mon_rep),
             node_mass=f32(mass), node_inv_mass=f32(inv_mass),
             grasp_node=i32(grasp_node), grasp_gripper=i32(grasp_gripper),
             grasp_offset=f32(grasp_offset.reshape(-1, 3), wp.vec3),
@@ -176,7 +187,7 @@ class Replicas:
             attach_weights_b=f32(att(base.attach_weights_b.numpy()), wp.vec4),
             tet_colour_offsets=offs * R, attach_colour_offsets=a_offs * R,
             rest_positions_np=np.tile(rest, (R, 1)), tets_np=tets,
-            tet_strain_monitored_np=mon[tet_copy, tet_src], fixed_np=fixed,
+            tet_strain_monitored_np=mon_rep, fixed_np=fixed,
             grasp_node_np=grasp_node, grasp_gripper_np=grasp_gripper, grasp_offset_np=grasp_offset.reshape(-1, 3),
             node_mass_np=mass,
         )  # fmt: skip
@@ -194,7 +205,7 @@ class Replicas:
         """New per-copy stiffness fields (R, T) in base tet order, in place (no rebuild; graph-safe)."""
         scale = np.asarray(scale, float).reshape(self.R, self.T)
         self._tet_scale = scale.copy()
-        self.model.tet_stiffness_scale.assign(scale[self.tet_copy, self.tet_src].astype(np.float32))
+        self.model.tet_stiffness_scale.assign(_per_copy_by_colour(scale, self._offs).astype(np.float32))
 
     @property
     def tet_scale(self) -> np.ndarray:
