@@ -61,7 +61,7 @@ if [[ $MODE == bench ]]; then
   echo "=== 3. grasp selection on liver-fine, its phases ($(el)s)"
   timeout --signal=INT --kill-after=10 120 python3 -m bench.bench_grasp --device "$DEV" "${GR[@]}" 2>&1 \
     | grep -v Warning | tee "$OUT/grasp.txt" | tail -n 10
-  if [[ $DEV != cpu && ${BRIEF:-0} != 1 ]]; then  # a quarter of the GPU budget: what the 2 s would cost
+  if [[ $DEV != cpu ]]; then  # a quarter of the GPU budget: what the 2 s would cost
     timeout --signal=INT --kill-after=10 60 python3 -m bench.bench_grasp --device "$DEV" --fine --scenarios liver_1 \
       --repeats 1 --candidates 64 --local-candidates 16 --refine 4 2>&1 | grep -v Warning | tee "$OUT/grasp_quarter.txt" \
       | tail -n 6
