@@ -15,6 +15,7 @@
 # Dry run on the CPU: GPU10_DEVICE=cpu OUT=/tmp/g10 bash bench/gpu_session10.sh bench; ... collect
 set -u
 MODE=${1:-bench}
+if [[ ${MINI:-0} == 1 ]]; then BRIEF=1; APP_MIN=0; fi  # MINI=1 (about 250 s): no liver-fine rows, no breakdown, no app
 DEV=${GPU10_DEVICE:-cuda}
 OUT=${OUT:-/tmp/gpu10_out}
 APP_DIR=/tmp/app10
@@ -52,10 +53,10 @@ if [[ $MODE == bench ]]; then
     --modes mppi $([[ ${BRIEF:-0} == 1 ]] || echo sim) --rollouts "$M" --out "$OUT/coarse.json" 2>&1 | grep -v Warning | tee "$OUT/coarse.txt" | grep '^| liver'
   echo "=== 1b. the same with every monitored tet's strain in float64 (session 9's peaks) ($(el)s)"
   [[ $DEV != cpu ]] && SCH2=(fused_shared_fast:128 fused_shared_fast) || SCH2=(serial)
-  timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto liver-fine/auto \
-    --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --peaks-unscreened --out "$OUT/unscreened.json" 2>&1 \
+  timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto \
+    $([[ ${MINI:-0} == 1 ]] || echo liver-fine/auto) --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --peaks-unscreened --out "$OUT/unscreened.json" 2>&1 \
     | grep -v Warning | tee "$OUT/unscreened.txt" | grep '^| liver'
-  timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver-fine/auto \
+  [[ ${MINI:-0} == 1 ]] || timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver-fine/auto \
     --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --out "$OUT/fine.json" 2>&1 \
     | grep -v Warning | tee "$OUT/fine.txt" | grep '^| liver'
   echo "=== 3. grasp selection on liver-fine, its phases ($(el)s)"
@@ -66,6 +67,7 @@ if [[ $MODE == bench ]]; then
       --repeats 1 --candidates 64 --local-candidates 16 --refine 4 2>&1 | grep -v Warning | tee "$OUT/grasp_quarter.txt" \
       | tail -n 6
   fi
+  if [[ ${MINI:-0} == 1 ]]; then echo "=== done, MINI ($(el)s)"; exit 0; fi
   echo "=== 2. the fused step's breakdown ($(el)s)"
   timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
     2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'
