@@ -15,11 +15,14 @@ import numpy as np
 import warp as wp
 
 from sim import kernels
+from sim.cpu_threads import over_worlds
 from sim.launch import kernel_inputs
 from sim.peaks import WorldPeaks
 from sim.types import Control, Model, State
 
 SOLVER_METHODS = ("gauss_seidel", "jacobi")
+# the serial step kernel's per-world arrays (W, ...): a chunk of worlds gets views of their rows
+_PER_WORLD = ("gripper_start", "gripper_end", "x", "v", "x_prev", "lambdas")
 SCHEDULES = ("serial", "parallel", "fused")
 
 
@@ -233,9 +236,19 @@ class XPBDSolver:
             return
         if m.num_grippers:
             wp.copy(s.gripper_start, state_out.gripper_positions)
-        if self.schedule == "serial":
+        if self.schedule == "serial":  # one thread per world; the worlds split among the cores (sim.cpu_threads)
             serial = kernels.step_worlds_serial
-            wp.launch(serial, dim=W, inputs=kernel_inputs(serial, **args), device=m.device)
+
+            # a material per world (identification's hypotheses: W entries) is cut with the worlds; one entry is
+            # every world's; any other count (world w takes entry w % P) runs in one piece
+            per_world = _PER_WORLD + tuple(k for k in ("youngs", "poisson") if args[k].shape[0] == W > 1)
+            whole = any(args[k].shape[0] not in (1, W) for k in ("youngs", "poisson"))
+
+            def launch(w0: int, w1: int) -> None:
+                part = {k: (a[w0:w1] if k in per_world else a) for k, a in args.items()}
+                wp.launch(serial, dim=w1 - w0, inputs=kernel_inputs(serial, **part), device=m.device)
+
+            over_worlds(W, launch, ("step_worlds_serial", str(m.device))) if W > 1 and not whole else launch(0, W)
         else:
             self._step_parallel(W, h, s, grip_end, x, v)
         if peaks:

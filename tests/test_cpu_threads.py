@@ -1,0 +1,79 @@
+"""World-parallel CPU launches (sim/cpu_threads.py): the same worlds bit for bit with any number of threads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+import sim.cpu_threads as ct
+from sim.scenes import make_scene
+from sim.solver import XPBDSolver
+from sim.types import Control, make_state
+
+
+def test_world_chunks_cover_the_worlds_evenly():
+    for W in (1, 2, 5, 64, 301):
+        for n in (1, 2, 3, 8):
+            chunks = ct.world_chunks(W, n)
+            assert chunks[0][0] == 0 and chunks[-1][1] == W
+            assert all(a[1] == b[0] for a, b in zip(chunks[:-1], chunks[1:], strict=True))
+            sizes = [w1 - w0 for w0, w1 in chunks]
+            assert len(chunks) == min(n, W) and min(sizes) >= 1 and max(sizes) - min(sizes) <= 1
+
+
+def _stepped(model, W: int, threads: int, monkeypatch, steps: int = 3) -> np.ndarray:
+    monkeypatch.setenv(ct.ENV, str(threads))
+    st = make_state(model, W)
+    g0 = st.gripper_positions.numpy()
+    g = (g0 + np.random.default_rng(1).normal(0.0, 0.003, g0.shape)).astype(np.float32)  # a different pull per world
+    ctrl = Control(wp.array(g, dtype=wp.vec3, device="cpu"))
+    solver = XPBDSolver(model, substeps=2, iterations=2)
+    for _ in range(steps):  # the first step runs in one piece (the module's load), the others split
+        solver.step(st, st, ctrl, 0.1)
+    return st.positions.numpy()
+
+
+@pytest.mark.parametrize("scene", ["liver", "triangulation"])
+def test_serial_step_split_among_threads_is_the_one_piece_step(scene, monkeypatch):
+    model = make_scene(scene).build("cpu")
+    one = _stepped(model, 5, 1, monkeypatch)
+    assert np.abs(one - one[:1]).max() > 1e-5  # the worlds differ: a split in the wrong place would show
+    for n in (2, 3):
+        np.testing.assert_array_equal(_stepped(model, 5, n, monkeypatch), one)
+
+
+@pytest.mark.parametrize("entries", [5, 2])
+def test_a_material_per_world_is_cut_with_the_worlds(entries, monkeypatch):
+    # identification's hypotheses: one E per world (cut with the worlds); 2 entries for 5 worlds (world w takes
+    # entry w % 2): one piece
+    model = make_scene("patch").build("cpu").with_material(youngs_modulus=np.linspace(3e3, 9e3, entries))
+    one = _stepped(model, 5, 1, monkeypatch)
+    np.testing.assert_array_equal(_stepped(model, 5, 3, monkeypatch), one)
+    # and the material matters here: the same pulls with one E move the nodes elsewhere
+    uniform = _stepped(make_scene("patch").build("cpu").with_material(youngs_modulus=3e3), 5, 3, monkeypatch)
+    assert np.abs(uniform - one).max() > 1e-6
+
+
+def test_an_error_in_a_chunk_is_raised_to_the_caller(monkeypatch):
+    monkeypatch.setenv(ct.ENV, "3")
+    seen = []
+
+    def launch(w0: int, w1: int) -> None:
+        seen.append((w0, w1))
+        if w0 > 0:
+            raise RuntimeError(f"chunk {w0}..{w1} failed")
+
+    ct.over_worlds(6, launch, key="test-error-first")  # the first call runs in one piece
+    with pytest.raises(RuntimeError, match="failed"):
+        ct.over_worlds(6, launch, key="test-error-first")
+    assert sorted(seen[1:]) == [(0, 2), (2, 4), (4, 6)]
+
+
+def test_a_bad_thread_count_names_the_variable(monkeypatch):
+    for bad in ("0", "two"):
+        monkeypatch.setenv(ct.ENV, bad)
+        with pytest.raises(ValueError, match=ct.ENV):
+            ct.cpu_threads()
+    monkeypatch.delenv(ct.ENV)
+    assert 1 <= ct.cpu_threads() <= ct.MAX_THREADS
