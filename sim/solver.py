@@ -245,7 +245,8 @@ class XPBDSolver:
             whole = any(args[k].shape[0] not in (1, W) for k in ("youngs", "poisson"))
 
             def launch(w0: int, w1: int) -> None:
-                part = {k: (a[w0:w1] if k in per_world else a) for k, a in args.items()}
+                # (an empty array, e.g. no grippers, is passed whole: Warp refuses to slice it, and nothing reads it)
+                part = {k: (a[w0:w1] if k in per_world and a.size else a) for k, a in args.items()}
                 wp.launch(serial, dim=w1 - w0, inputs=kernel_inputs(serial, **part), device=m.device)
 
             over_worlds(W, launch, ("step_worlds_serial", str(m.device))) if W > 1 and not whole else launch(0, W)

@@ -25,6 +25,8 @@ def test_world_chunks_cover_the_worlds_evenly():
 def _stepped(model, W: int, threads: int, monkeypatch, steps: int = 3) -> np.ndarray:
     monkeypatch.setenv(ct.ENV, str(threads))
     st = make_state(model, W)
+    x0 = st.positions.numpy()  # each world starts a little differently, and is pulled differently
+    st.positions.assign((x0 + np.random.default_rng(2).normal(0.0, 2e-4, x0.shape)).astype(np.float32))
     g0 = st.gripper_positions.numpy()
     g = (g0 + np.random.default_rng(1).normal(0.0, 0.003, g0.shape)).astype(np.float32)  # a different pull per world
     ctrl = Control(wp.array(g, dtype=wp.vec3, device="cpu"))
@@ -34,9 +36,10 @@ def _stepped(model, W: int, threads: int, monkeypatch, steps: int = 3) -> np.nda
     return st.positions.numpy()
 
 
-@pytest.mark.parametrize("scene", ["liver", "triangulation"])
+@pytest.mark.parametrize("scene", ["liver", "triangulation", "no grippers"])
 def test_serial_step_split_among_threads_is_the_one_piece_step(scene, monkeypatch):
-    model = make_scene(scene).build("cpu")
+    base = make_scene("liver" if scene == "no grippers" else scene)
+    model = (base.with_grippers(np.zeros((0, 3))) if scene == "no grippers" else base).build("cpu")
     one = _stepped(model, 5, 1, monkeypatch)
     assert np.abs(one - one[:1]).max() > 1e-5  # the worlds differ: a split in the wrong place would show
     for n in (2, 3):
