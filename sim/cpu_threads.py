@@ -24,6 +24,15 @@ _pool_lock = threading.Lock()
 _loaded: set[Hashable] = set()  # launches that ran once in one piece (Warp loads a kernel's module on its first one)
 
 
+def _forget_pool() -> None:  # a forked child has none of the parent's threads: it starts its own pool
+    global _pool, _pool_size
+    _pool, _pool_size = None, 0
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
 def cpu_threads() -> int:
     """Threads for world-parallel CPU launches: ``$TISSUE_MPPI_CPU_THREADS``, else the cores (at most 8)."""
     value = os.environ.get(ENV)

@@ -80,3 +80,28 @@ def test_a_bad_thread_count_names_the_variable(monkeypatch):
             ct.cpu_threads()
     monkeypatch.delenv(ct.ENV)
     assert 1 <= ct.cpu_threads() <= ct.MAX_THREADS
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
+def test_a_forked_child_launches_with_a_pool_of_its_own(monkeypatch):
+    import os
+
+    monkeypatch.setenv(ct.ENV, "2")
+    ct.over_worlds(4, lambda w0, w1: None, key="test-fork")  # the parent's pool exists
+    ct.over_worlds(4, lambda w0, w1: None, key="test-fork")
+    pid = os.fork()
+    if pid == 0:  # the child: a split launch must finish (the parent's worker threads are not there)
+        done = []
+        ct.over_worlds(4, lambda w0, w1: done.append((w0, w1)), key="test-fork")
+        os._exit(0 if sorted(done) == [(0, 2), (2, 4)] else 1)
+    import signal
+    import time
+
+    t_end = time.monotonic() + 60.0  # a child waiting on threads it does not have would wait forever
+    while (done := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    if done[0] == 0:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child's split launch did not finish in 60 s")
+    assert os.waitstatus_to_exitcode(done[1]) == 0
