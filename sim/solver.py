@@ -236,9 +236,8 @@ class XPBDSolver:
             return
         if m.num_grippers:
             wp.copy(s.gripper_start, state_out.gripper_positions)
-        if self.schedule == "serial":  # one thread per world; the worlds split among the cores (sim.cpu_threads)
+        if self.schedule == "serial":  # one thread per world; on the CPU the worlds split among the cores
             serial = kernels.step_worlds_serial
-
             # a material per world (identification's hypotheses: W entries) is cut with the worlds; one entry is
             # every world's; any other count (world w takes entry w % P) runs in one piece
             per_world = _PER_WORLD + tuple(k for k in ("youngs", "poisson") if args[k].shape[0] == W > 1)
@@ -249,7 +248,10 @@ class XPBDSolver:
                 part = {k: (a[w0:w1] if k in per_world and a.size else a) for k, a in args.items()}
                 wp.launch(serial, dim=w1 - w0, inputs=kernel_inputs(serial, **part), device=m.device)
 
-            over_worlds(W, launch, ("step_worlds_serial", str(m.device))) if W > 1 and not whole else launch(0, W)
+            if W > 1 and not whole and wp.get_device(m.device).is_cpu:  # (CUDA launches are asynchronous already)
+                over_worlds(W, launch, ("step_worlds_serial", str(m.device)))
+            else:
+                launch(0, W)
         else:
             self._step_parallel(W, h, s, grip_end, x, v)
         if peaks:
