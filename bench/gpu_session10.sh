@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
-# Session 10's GPU work, in two back-to-back device calls after the kit's stage call (run from the repository root):
+# Session 10's GPU work (reordered in session 11), in two back-to-back device calls after the kit's stage call (run from the repository root):
 #   call 1: carry [".devkit/b", ".whl", ".whl_app"], timeout_s 600,
 #           command `source .devkit/b/install.sh && bash bench/gpu_session10.sh bench`
 #   call 2 (at once, while the machine is warm): carry [], timeout_s 600,
 #           command `bash bench/gpu_session10.sh collect`
-# bench: (1) coarse liver at M = 300, lanes per world 96..192 against the default (issue 15's 1.5 ms); (2) the fused
-#   step's breakdown (bench/fused_breakdown.py: per-phase latency measured); (3) grasp selection on liver-fine with its
-#   phases (issue 14's 2 s); then (4) starts the web app on CUDA in a process session of its own (setsid: it outlives
-#   the call) for 10 minutes of real-time autonomy and 2 x 1 minute as fast as possible (at the app's GIL switch
-#   interval, then at 1 ms), and follows its log until the call's END_S.
+# bench, in this order: (0) the CUDA tests of the screened peaks and the epilogue; (1) coarse liver at M = 300, lanes
+#   per world 96..192 against the default (issue 15's 1.5 ms), (1b) the same unscreened, and liver-fine; (3) grasp
+#   selection on liver-fine with its phases (issue 14's 2 s), and at a quarter of the budget; (2) the fused step's
+#   breakdown (bench/fused_breakdown.py: per-phase latency measured); then (4) starts the web app on CUDA in a process
+#   session of its own (setsid: it outlives the call) for 10 minutes of real-time autonomy and 2 x 1 minute as fast as
+#   possible (at the app's GIL switch interval, then at 1 ms), and follows its log until the call's END_S.
+# MINI=1 stops after (3) without the liver-fine rows (about 250 s); BRIEF=1 fewer rows; APP_MIN=0 no app.
 # APP_INLINE=1 runs the app in the bench call instead, for APP_MIN minutes (within END_S).
 # collect: waits for the app to finish (at most COLLECT_S), then copies its log and samples to $OUT.
 # $OUT: coarse.txt, breakdown.txt/.json, grasp.txt, app.log, app_cuda.json (call 2; a partial copy in call 1).
