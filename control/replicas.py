@@ -121,11 +121,8 @@ class Replicas:
         offs = np.asarray(base.tet_colour_offsets, int)
         a_offs = np.asarray(base.attach_colour_offsets, int)
         # replica tet order: colour by colour, the colour's block for copy 0, 1, ..., R-1
-        tet_src = np.concatenate([np.tile(np.arange(offs[c], offs[c + 1]), R) for c in range(len(offs) - 1)])
         tet_copy = np.concatenate([np.repeat(np.arange(R), offs[c + 1] - offs[c]) for c in range(len(offs) - 1)])
-        att_src = np.concatenate([np.tile(np.arange(a_offs[c], a_offs[c + 1]), R) for c in range(len(a_offs) - 1)])
         att_copy = np.concatenate([np.repeat(np.arange(R), a_offs[c + 1] - a_offs[c]) for c in range(len(a_offs) - 1)])
-        self.tet_src, self.tet_copy = tet_src.astype(int, copy=False), tet_copy.astype(int, copy=False)
         self._offs = offs
 
         # per-tet arrays in replica order by tiling each colour's block (a gather of R x T rows took 10x longer)
@@ -168,7 +165,7 @@ class Replicas:
         def i32(a, dtype=int):
             return wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=dtype, device=d)
 
-        att = lambda a: np.asarray(a)[att_src]
+        att = lambda a: _tile_by_colour(np.asarray(a), a_offs, R)
         self.model = dataclasses.replace(
             base,
             num_nodes=R * N, num_tets=R * T, num_grippers=R * G,
