@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from sim.cpu_threads import over_worlds
 from sim.elements import (
     deformation_gradient,
     elastic_corner_forces,
@@ -120,34 +121,77 @@ class PeakInputs:
 
 
 @wp.func
+def lane_stretch_estimate(w: int, lane: int, nb: int, p: PeakInputs, x: wp.array2d(dtype=wp.vec3)) -> wp.float32:
+    """The largest float32 estimate of sigma_max^2 over this lane's share of the monitored tets (0 if none)."""
+    est = wp.float32(0.0)  # sigma^2 >= 0
+    for j in range(lane, p.num_monitored, nb):
+        est = wp.max(est, tet_stretch_squared_estimate(w, p.monitored_tets[j], p.tets, p.rest_inv, x))
+    return est
+
+
+@wp.func
+def lane_strain(w: int, lane: int, nb: int, p: PeakInputs, x: wp.array2d(dtype=wp.vec3), near: wp.float32) -> float:
+    """The largest ln(sigma_max) over this lane's share of the monitored tets (``p.strain_floor`` if none); screened
+    (``p.screen``): only tets whose estimate is not below ``near``."""
+    s = p.strain_floor
+    for j in range(lane, p.num_monitored, nb):
+        tet = p.monitored_tets[j]
+        exact = True
+        if p.screen != 0:
+            if tet_stretch_squared_estimate(w, tet, p.tets, p.rest_inv, x) < near:  # (NaN: the exact path)
+                exact = False
+        if exact:
+            s = wp.max(s, tet_log_strain(w, tet, p.tets, p.rest_inv, x))
+    return s
+
+
+@wp.func
+def lane_gripper_force(w: int, lane: int, nb: int, g: int, p: PeakInputs, x: wp.array2d(dtype=wp.vec3)) -> wp.vec3:
+    """This lane's share of gripper ``g``'s elastic reaction (N, without the carried weight)."""
+    f = wp.vec3()
+    for e in range(p.gripper_pair_offsets[g] + lane, p.gripper_pair_offsets[g + 1], nb):
+        f += weighted_corner_force(w, p.pair_tet[e], p.pair_corner_weight[e], p.tets, p.rest_inv, p.volume,
+                                   p.stiffness_scale, p.youngs, p.poisson, x)  # fmt: skip
+    return f
+
+
+@wp.func
+def screen_threshold(largest_estimate: wp.float32) -> wp.float32:
+    """Estimates below this get no float64 strain (``SCREEN_MARGIN``)."""
+    return largest_estimate * (1.0 - SCREEN_MARGIN) - SCREEN_MARGIN
+
+
+@wp.func
 def block_peaks(w: int, lane: int, nb: int, p: PeakInputs, x: wp.array2d(dtype=wp.vec3)):
     """Write peak_strain[w] and peak_force[w] (N) of positions ``x`` (see the module docstring), computed by the
     ``nb`` lanes of world ``w``'s block. All lanes must call it (it holds block reductions), with ``p.on`` != 0."""
-    s = p.strain_floor
+    near = wp.float32(0.0)
     if p.screen != 0:
-        est = wp.float32(0.0)  # sigma^2 >= 0
-        for j in range(lane, p.num_monitored, nb):
-            est = wp.max(est, tet_stretch_squared_estimate(w, p.monitored_tets[j], p.tets, p.rest_inv, x))
-        near = wp.tile_max(wp.tile(est))[0] * (1.0 - SCREEN_MARGIN) - SCREEN_MARGIN
-        for j in range(lane, p.num_monitored, nb):
-            tet = p.monitored_tets[j]
-            if not (tet_stretch_squared_estimate(w, tet, p.tets, p.rest_inv, x) < near):  # (NaN: the exact path)
-                s = wp.max(s, tet_log_strain(w, tet, p.tets, p.rest_inv, x))
-    else:
-        for j in range(lane, p.num_monitored, nb):
-            s = wp.max(s, tet_log_strain(w, p.monitored_tets[j], p.tets, p.rest_inv, x))
-    s_max = wp.tile_max(wp.tile(s))[0]
+        near = screen_threshold(wp.tile_max(wp.tile(lane_stretch_estimate(w, lane, nb, p, x)))[0])
+    s_max = wp.tile_max(wp.tile(lane_strain(w, lane, nb, p, x, near)))[0]
     f_max = wp.float32(0.0)  # world_peaks starts from 0 N too
     for g in range(p.num_grippers):
-        f = wp.vec3()
-        for e in range(p.gripper_pair_offsets[g] + lane, p.gripper_pair_offsets[g + 1], nb):
-            f += weighted_corner_force(w, p.pair_tet[e], p.pair_corner_weight[e], p.tets, p.rest_inv, p.volume,
-                                       p.stiffness_scale, p.youngs, p.poisson, x)  # fmt: skip
-        total = wp.tile_sum(wp.tile(f, preserve_type=True))[0] + p.gripper_weight[g]
-        f_max = wp.max(f_max, wp.length(total))
+        total = wp.tile_sum(wp.tile(lane_gripper_force(w, lane, nb, g, p, x), preserve_type=True))[0]
+        f_max = wp.max(f_max, wp.length(total + p.gripper_weight[g]))
     if lane == 0:
         p.peak_strain[w] = s_max
         p.peak_force[w] = f_max
+
+
+@wp.kernel
+def world_peaks_serial(p: PeakInputs, x: wp.array2d(dtype=wp.vec3)):
+    """Thread ``w``: peak_strain[w] and peak_force[w], one thread per world and no tile storage (the CPU's launch:
+    Warp's CPU tile storage is one static buffer per module, so tiled launches cannot run from several threads)."""
+    w = wp.tid()
+    near = wp.float32(0.0)
+    if p.screen != 0:
+        near = screen_threshold(lane_stretch_estimate(w, 0, 1, p, x))
+    s = lane_strain(w, 0, 1, p, x, near)
+    f_max = wp.float32(0.0)
+    for g in range(p.num_grippers):
+        f_max = wp.max(f_max, wp.length(lane_gripper_force(w, 0, 1, g, p, x) + p.gripper_weight[g]))
+    p.peak_strain[w] = s
+    p.peak_force[w] = f_max
 
 
 @wp.kernel
@@ -228,17 +272,21 @@ class WorldPeaks:
                                 dtype=wp.vec3, device=dev)  # fmt: skip
         self._inputs: dict[tuple[int, int], PeakInputs] = {}
 
-    def inputs(self, peak_strain: wp.array, peak_force: wp.array) -> PeakInputs:
-        """The kernels' ``PeakInputs`` writing into ``peak_strain`` (W,) and ``peak_force`` (W,) N (kept per pair of
-        output arrays: a launch or a graph capture then reuses one struct)."""
-        key = (peak_strain.ptr, peak_force.ptr)
+    def inputs(self, peak_strain: wp.array, peak_force: wp.array, youngs: wp.array | None = None,
+               poisson: wp.array | None = None) -> PeakInputs:
+        """The kernels' ``PeakInputs`` writing into ``peak_strain`` (W,) and ``peak_force`` (W,) N, with the model's
+        material unless ``youngs`` / ``poisson`` are given (kept per set of arrays: a launch or a graph capture then
+        reuses one struct)."""
+        m = self.model
+        youngs = m.youngs_modulus if youngs is None else youngs
+        poisson = m.poisson_ratio if poisson is None else poisson
+        key = (peak_strain.ptr, peak_force.ptr, youngs.ptr, poisson.ptr)
         if key not in self._inputs:
-            m = self.model
             p = PeakInputs()
             p.on = 1
             p.screen = int(self.screen)
             p.tets, p.rest_inv, p.volume = m.tets, m.tet_rest_inv, m.tet_volume
-            p.stiffness_scale, p.youngs, p.poisson = m.tet_stiffness_scale, m.youngs_modulus, m.poisson_ratio
+            p.stiffness_scale, p.youngs, p.poisson = m.tet_stiffness_scale, youngs, poisson
             p.monitored_tets, p.num_monitored, p.strain_floor = self._monitored, self.num_monitored, self.strain_floor
             p.pair_tet, p.pair_corner_weight = self._pair_tet, self._corner_weight
             p.gripper_pair_offsets, p.gripper_weight = self._offsets, self._weight
@@ -252,7 +300,23 @@ class WorldPeaks:
         W = x.shape[0]
         if peak_strain.shape[0] != W or peak_force.shape[0] != W:
             raise ValueError(f"peak arrays must have {W} entries, got {peak_strain.shape} and {peak_force.shape}")
-        wp.launch_tiled(world_peaks_tiled, dim=[W], block_dim=self.block_dim, device=self.model.device,
+        dev = wp.get_device(self.model.device)
+        if dev.is_cpu and self.block_dim == 1:  # one thread per world, the worlds split among the cores
+            material = (self.model.youngs_modulus, self.model.poisson_ratio)
+            counts = {a.shape[0] for a in material}
+            cut = [a.shape[0] == W > 1 for a in material]  # a material per world is cut with the worlds
+
+            def launch(w0: int, w1: int) -> None:
+                part = [a[w0:w1] if c else a for a, c in zip(material, cut, strict=True)]
+                wp.launch(world_peaks_serial, dim=w1 - w0, device=dev,
+                          inputs=[self.inputs(peak_strain[w0:w1], peak_force[w0:w1], *part), x[w0:w1]])  # fmt: skip
+
+            if W > 1 and counts <= {1, W}:  # (world w takes entry w % P: any other count runs in one piece)
+                over_worlds(W, launch, ("world_peaks_serial", str(dev)))
+            else:
+                launch(0, W)
+            return
+        wp.launch_tiled(world_peaks_tiled, dim=[W], block_dim=self.block_dim, device=dev,
                         inputs=[self.inputs(peak_strain, peak_force), x])  # fmt: skip
 
 

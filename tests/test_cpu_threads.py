@@ -7,6 +7,7 @@ import pytest
 import warp as wp
 
 import sim.cpu_threads as ct
+from sim.peaks import WorldPeaks
 from sim.scenes import make_scene
 from sim.solver import XPBDSolver
 from sim.types import Control, make_state
@@ -56,6 +57,40 @@ def test_a_material_per_world_is_cut_with_the_worlds(entries, monkeypatch):
     # and the material matters here: the same pulls with one E move the nodes elsewhere
     uniform = _stepped(make_scene("patch").build("cpu").with_material(youngs_modulus=3e3), 5, 3, monkeypatch)
     assert np.abs(uniform - one).max() > 1e-6
+
+
+
+def _peaks(model, W: int, threads: int, screen: bool, monkeypatch) -> tuple[np.ndarray, np.ndarray]:
+    monkeypatch.setenv(ct.ENV, str(threads))
+    st = make_state(model, W)
+    x0 = st.positions.numpy()  # each world deformed differently
+    st.positions.assign((x0 + np.random.default_rng(3).normal(0.0, 1e-3, x0.shape)).astype(np.float32))
+    peaks = WorldPeaks(model, screen=screen)
+    assert peaks.block_dim == 1  # the CPU's serial launch, split among the threads
+    s, f = wp.zeros(W, dtype=float, device="cpu"), wp.zeros(W, dtype=float, device="cpu")
+    for _ in range(2):  # the first launch runs in one piece (the module's load), the second splits
+        s.fill_(123.0)
+        f.fill_(123.0)
+        peaks.launch(st.positions, s, f)
+    return s.numpy(), f.numpy()
+
+
+@pytest.mark.parametrize("material", ["one", "per world", "two entries"])
+@pytest.mark.parametrize("screen", [False, True])
+def test_world_peaks_split_among_threads_are_the_one_piece_peaks(material, screen, monkeypatch):
+    model = make_scene("liver").build("cpu")
+    E = {"one": None, "per world": np.linspace(3e3, 9e3, 5), "two entries": np.array([3e3, 9e3])}[material]
+    if E is not None:
+        model = model.with_material(youngs_modulus=E)
+    s1, f1 = _peaks(model, 5, 1, screen, monkeypatch)
+    assert len(set(np.round(s1, 7))) == 5 and len(set(np.round(f1, 6))) == 5  # every world written, each its own
+    for n in (2, 3):
+        s, f = _peaks(model, 5, n, screen, monkeypatch)
+        np.testing.assert_array_equal(s, s1)
+        np.testing.assert_array_equal(f, f1)
+    if material == "per world":  # the force reads world w's own E: the same worlds with one E give other forces
+        _, f_one = _peaks(model.with_material(youngs_modulus=3e3), 5, 3, screen, monkeypatch)
+        assert np.abs(f_one - f1).max() > 1e-3 * np.abs(f1).max()
 
 
 def test_an_error_in_a_chunk_is_raised_to_the_caller(monkeypatch):
