@@ -272,8 +272,13 @@ class WorldPeaks:
                                 dtype=wp.vec3, device=dev)  # fmt: skip
         self._inputs: dict[tuple[int, int], PeakInputs] = {}
 
-    def inputs(self, peak_strain: wp.array, peak_force: wp.array, youngs: wp.array | None = None,
-               poisson: wp.array | None = None) -> PeakInputs:
+    def inputs(
+        self,
+        peak_strain: wp.array,
+        peak_force: wp.array,
+        youngs: wp.array | None = None,
+        poisson: wp.array | None = None,
+    ) -> PeakInputs:
         """The kernels' ``PeakInputs`` writing into ``peak_strain`` (W,) and ``peak_force`` (W,) N, with the model's
         material unless ``youngs`` / ``poisson`` are given (kept per set of arrays: a launch or a graph capture then
         reuses one struct)."""

@@ -59,7 +59,6 @@ def test_a_material_per_world_is_cut_with_the_worlds(entries, monkeypatch):
     assert np.abs(uniform - one).max() > 1e-6
 
 
-
 def _peaks(model, W: int, threads: int, screen: bool, monkeypatch) -> tuple[np.ndarray, np.ndarray]:
     monkeypatch.setenv(ct.ENV, str(threads))
     st = make_state(model, W)
