@@ -10,14 +10,15 @@
 #   breakdown (bench/fused_breakdown.py: per-phase latency measured); then (4) starts the web app on CUDA in a process
 #   session of its own (setsid: it outlives the call) for 10 minutes of real-time autonomy and 2 x 1 minute as fast as
 #   possible (at the app's GIL switch interval, then at 1 ms), and follows its log until the call's END_S.
-# MINI=1 stops after (3) without the liver-fine rows (about 250 s); BRIEF=1 fewer rows; APP_MIN=0 no app.
+# MINI=1 stops after (3) without the liver-fine rows (about 250 s); MINI=1 APP_MIN=10 then goes on to (4), skipping (2)
+#   (about 250 s + the app's 12-13 minutes over two calls); BRIEF=1 fewer rows; APP_MIN=0 no app.
 # APP_INLINE=1 runs the app in the bench call instead, for APP_MIN minutes (within END_S).
 # collect: waits for the app to finish (at most COLLECT_S), then copies its log and samples to $OUT.
 # $OUT: coarse.txt, breakdown.txt/.json, grasp.txt, app.log, app_cuda.json (call 2; a partial copy in call 1).
 # Dry run on the CPU: GPU10_DEVICE=cpu OUT=/tmp/g10 bash bench/gpu_session10.sh bench; ... collect
 set -u
 MODE=${1:-bench}
-if [[ ${MINI:-0} == 1 ]]; then BRIEF=1; APP_MIN=0; fi  # MINI=1 (about 250 s): no liver-fine rows, no breakdown, no app
+if [[ ${MINI:-0} == 1 ]]; then BRIEF=1; APP_MIN=${APP_MIN:-0}; fi  # MINI=1 (about 250 s): no liver-fine rows, no breakdown, no app unless APP_MIN
 DEV=${GPU10_DEVICE:-cuda}
 OUT=${OUT:-/tmp/gpu10_out}
 APP_DIR=/tmp/app10
@@ -69,10 +70,12 @@ if [[ $MODE == bench ]]; then
       --repeats 1 --candidates 64 --local-candidates 16 --refine 4 2>&1 | grep -v Warning | tee "$OUT/grasp_quarter.txt" \
       | tail -n 6
   fi
-  if [[ ${MINI:-0} == 1 ]]; then echo "=== done, MINI ($(el)s)"; exit 0; fi
-  echo "=== 2. the fused step's breakdown ($(el)s)"
-  timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
-    2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'
+  if [[ ${MINI:-0} == 1 && ${APP_MIN:-10} == 0 ]]; then echo "=== done, MINI ($(el)s)"; exit 0; fi
+  if [[ ${MINI:-0} != 1 ]]; then
+    echo "=== 2. the fused step's breakdown ($(el)s)"
+    timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
+      2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'
+  fi
   if [[ ${APP_MIN:-10} == 0 ]]; then echo "=== done, no app run ($(el)s)"; exit 0; fi
   rm -rf "$APP_DIR"; mkdir -p "$APP_DIR"
   if [[ ${APP_INLINE:-0} == 1 ]]; then  # a short app run in this call (too little device time for 10 minutes)
