@@ -13,6 +13,7 @@
 # MINI=1 stops after (3) without the liver-fine rows (about 250 s); MINI=1 APP_MIN=10 then goes on to (4), skipping (2)
 #   (about 250 s + the app's 12-13 minutes over two calls); BRIEF=1 fewer rows; APP_MIN=0 no app.
 # APP_INLINE=1 runs the app in the bench call instead, for APP_MIN minutes (within END_S).
+# app (APP_INLINE=1 APP_MIN=N): only section (4), on a warm machine (export PYTHONPATH=/tmp/site first).
 # collect: waits for the app to finish (at most COLLECT_S), then copies its log and samples to $OUT.
 # $OUT: coarse.txt, breakdown.txt/.json, grasp.txt, app.log, app_cuda.json (call 2; a partial copy in call 1).
 # Dry run on the CPU: GPU10_DEVICE=cpu OUT=/tmp/g10 bash bench/gpu_session10.sh bench; ... collect
@@ -41,6 +42,7 @@ else
   GR=(--scenarios liver_1 --candidates 2 --repeats 1); END_S=${END_S:-100}; COLLECT_S=${COLLECT_S:-120}
   export PYTHONPATH=$PWD
 fi
+if [[ $MODE == bench || $MODE == app ]]; then  # app: section (4) alone, on a machine warm from an earlier call
 if [[ $MODE == bench ]]; then
   if [[ $DEV != cpu ]]; then
     echo "=== 0. CUDA tests: the screened strain peaks, the fused step's epilogue ($(el)s)"
@@ -76,6 +78,7 @@ if [[ $MODE == bench ]]; then
     timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
       2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'
   fi
+fi
   if [[ ${APP_MIN:-10} == 0 ]]; then echo "=== done, no app run ($(el)s)"; exit 0; fi
   rm -rf "$APP_DIR"; mkdir -p "$APP_DIR"
   if [[ ${APP_INLINE:-0} == 1 ]]; then  # a short app run in this call (too little device time for 10 minutes)
