@@ -25,9 +25,9 @@ world. Here block ``w`` owns world ``w`` (``wp.launch_tiled``, ``w, lane = wp.ti
    corner forces, ``wp.tile_sum`` adds the lanes' sums, and the host-precomputed sum_k m_k g is added.
 
 Same element functions as ``sim/kernels.py``, so the results equal the old path's up to the order of
-the force summation. Any number of grippers (a loop over them, one block reduction each). On CPU the
-block has one lane unless ``wp.config.enable_cpu_blocks`` (then 8 cooperative fibers, as in the
-tests of the fused solver).
+the force summation. Any number of grippers (a loop over them, one block reduction each). On CPU a world
+has one thread (``world_peaks_serial``: no tiles, so the worlds split among the cores as the step's) unless
+``wp.config.enable_cpu_blocks`` (then a block of 8 cooperative fibers, as in the tests of the fused solver).
 """
 
 from __future__ import annotations
@@ -270,7 +270,7 @@ class WorldPeaks:
         self._offsets = wp.array(offsets, dtype=int, device=dev)
         self._weight = wp.array(weight.astype(np.float32).reshape(-1, 3) if G else np.zeros((1, 3), np.float32),
                                 dtype=wp.vec3, device=dev)  # fmt: skip
-        self._inputs: dict[tuple[int, int], PeakInputs] = {}
+        self._inputs: dict[tuple[int, int, int, int], PeakInputs] = {}
 
     def inputs(
         self,
