@@ -41,13 +41,14 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from control.grasp_batch import CopyChunk, chunk_bounds, each_chunk
 from control.grasp_candidates import candidate_points
 from control.replicas import CopyGrasp, Replicas, copy_world, model_tet_order
 from control.settings import setting, validate
 from control.task import Task
 from sim.scenes import Scene
-from sim.solver import XPBDSolver, reset_worlds, rest_at_state, with_own_rest_shape
-from sim.types import Control, State, make_state
+from sim.solver import rest_at_state, with_own_rest_shape
+from sim.types import State, make_state
 
 wp.set_module_options({"enable_backward": False})
 
@@ -218,41 +219,36 @@ class GraspSelector:
             grasps.append(CopyGrasp(nodes=nodes, positions=s))
             monitored.append(self._monitored(np.concatenate(nodes))[self._order_pred])
         mon = np.array(monitored)
-        rep = Replicas(self._sim, C, grasps=grasps, strain_monitored=mon)
+        grip0 = sets.copy()  # (C, G, 3)
         # the strain and force are measured with the predictor's material on the plant's physics: with gravity that
         # is the copies' own model (building a second replica model of hundreds of copies cost as much again)
-        rep_m = rep if self._sim is self._measure else Replicas(self._measure, C, grasps=grasps, strain_monitored=mon)
-        schedule = "parallel" if wp.get_device(self.device).is_cuda else None
-        solver = XPBDSolver(rep.model, substeps=substeps, iterations=iterations, schedule=schedule)
-        meas = XPBDSolver(rep_m.model, substeps=1, iterations=1, schedule=schedule)
+        chunks = [CopyChunk(self._sim, self._measure, grasps, mon, b, grip0, substeps, iterations, self.device)
+                  for b in chunk_bounds(C, self.device)]  # fmt: skip
         axes = np.eye(3)[:2] if sc.planar else np.eye(3)
         D = len(axes)
         P = task.num_points
         goals = task.goals.reshape(1, P, 3)
         lo, hi = (np.asarray(b, float) for b in sc.workspace)
-        grip0 = sets.copy()  # (C, G, 3)
         setup_s = time.perf_counter() - t0
         self._add_time("models_s", setup_s)
 
         # 0. with gravity: each copy settles on its own grasp first (the plant's state settled on another one)
-        st1 = make_state(rep.model, 1)
-        self._tile(rep, st1)
-        # one control array for the settle and the servo, so that their steps share one CUDA graph (_GraphStep)
-        ctrl1 = Control(wp.array(grip0.reshape(1, C * G, 3).astype(np.float32), dtype=wp.vec3, device=self.device))
-        servo_step = _GraphStep(solver, st1, ctrl1, 0.1)
-        for _ in range(cfg.settle_steps if cfg.gravity else 0):
-            servo_step()
-        # 1. probe: world 0 holds, world 1 + g * D + a moves gripper g along axis a
+        for ch in chunks:
+            self._tile(ch.rep, ch.st1)
+
+        def settle(ch: CopyChunk) -> None:
+            for _ in range(cfg.settle_steps if cfg.gravity else 0):
+                ch.step()
+
+        each_chunk(chunks, settle, "settle")
+        # 1. probe: world 0 holds, world 1 + g * D + a moves gripper g along axis a (one chunk after the other: the
+        # probe's worlds split among the CPU's threads already)
         Wp = 1 + G * D
-        st = make_state(rep.model, Wp)
-        reset_worlds(st1, st)
         targets = np.tile(grip0[None], (Wp, 1, 1, 1))  # (W, C, G, 3)
         for g in range(G):
             for a in range(D):
                 targets[1 + g * D + a, :, g] += cfg.probe * axes[a]
-        ctrl = Control(wp.array(targets.reshape(Wp, C * G, 3).astype(np.float32), dtype=wp.vec3, device=self.device))
-        solver.step(st, st, ctrl, 0.1)
-        y = self._points(rep, st)  # (W, C, P, 3)
+        y = np.concatenate([self._points(ch.rep, ch.probe(targets)) for ch in chunks], axis=1)  # (W, C, P, 3)
         t_servo = time.perf_counter()
         self._add_time("settle_probe_s", t_servo - t0 - setup_s)
         J = np.zeros((C, 3 * P, 3 * G))
@@ -262,11 +258,10 @@ class GraspSelector:
 
         # 2. servo and 3. settle, one world
         grip = grip0.copy()
-        y = self._points(rep, st1)[0]
+        y = np.concatenate([self._points(ch.rep, ch.st1)[0] for ch in chunks])
         peak_s = np.full(C, -1.0)
         peak_f = np.zeros(C)
         speed_s, speed_f = np.ones(C), np.ones(C)
-        peak_strain = wp.zeros((1, C), dtype=float, device=self.device)
         s_lim, f_lim = task.strain_limit, task.force_limit
         dist = float(np.linalg.norm(goals - y, axis=2).max())
         plan_steps = cfg.plan_steps or min(40, int(np.ceil(3.0 * dist / self.rate_limit)) + 4)
@@ -294,9 +289,13 @@ class GraspSelector:
             new = np.clip(grip + d, lo, hi)
             d = new - grip
             last_move[np.abs(d).reshape(C, -1).max(axis=1) > 1e-7] = k
-            ctrl1.gripper_targets.assign(new.reshape(1, C * G, 3).astype(np.float32))
-            servo_step()
-            y_new = self._points(rep, st1)[0]
+
+            def advance(ch: CopyChunk, new: np.ndarray = new) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                ch.move(new)
+                return (self._points(ch.rep, ch.st1)[0], *ch.peaks())  # targets (c, P, 3), strain, force (c,)
+
+            out = each_chunk(chunks, advance, "servo")
+            y_new, s, f = (np.concatenate(part) for part in zip(*out, strict=True))
             if k < plan_steps:  # Broyden: J += (dy - J d) d^T / |d|^2
                 dd = d.reshape(C, 3 * G)
                 dy = (y_new - y).reshape(C, 3 * P)
@@ -309,10 +308,6 @@ class GraspSelector:
                 )
                 J[ok] += corr[ok]
             grip, y = new, y_new
-            diag = meas.compute_diagnostics(st1)
-            rep.copy_peak_strain(diag.safety_strain, peak_strain)
-            s = peak_strain.numpy()[0].astype(np.float64)
-            f = np.linalg.norm(diag.gripper_force.numpy()[0].reshape(C, G, 3), axis=2).max(axis=1).astype(np.float64)
             y_hist.append(y)
             g_hist.append(grip)
             s_hist.append(s)
@@ -447,38 +442,3 @@ class GraspSelector:
         if ranked[0].final_error.max() <= margin * pre.final_error.max():
             return ranked
         return [pre] + [s for s in ranked if s is not pre]
-
-
-class _GraphStep:
-    """``solver.step(state, state, control, dt)`` in place: the settle's and the servo's step. On CUDA it is captured
-    into a graph on its second call (the first loads every kernel module) and replayed from then on: the parallel
-    schedule launches one kernel per colour and sweep (about 5800 per step at the plant's 10 x 10 on the fine liver),
-    and Python's launch overhead, not the GPU, bounded the selection (10-12 s on an H100 for 97 or 321 grasp sets
-    alike). The state and control arrays stay the same, so the graph's pointers stay valid; a failed capture falls
-    back to plain launches."""
-
-    graphs = True  # off: plain launches on CUDA too (the test that compares the two)
-
-    def __init__(self, solver: XPBDSolver, state: State, control: Control, dt: float) -> None:
-        self._solver, self._args = solver, (state, state, control, dt)
-        self._device = state.positions.device
-        self._capture = self.graphs and self._device.is_cuda
-        self._graph = None
-        self._warm = False  # the first call runs uncaptured: it loads the kernel modules
-
-    def __call__(self) -> None:
-        if self._graph is not None:
-            wp.capture_launch(self._graph)
-            return
-        if self._capture and self._warm:
-            try:
-                with wp.ScopedCapture(device=self._device) as capture:
-                    self._solver.step(*self._args)
-            except Exception:  # launches inside a failed capture did not run: step without a graph from now on
-                self._capture = False
-            else:
-                self._graph = capture.graph
-                wp.capture_launch(self._graph)
-                return
-        self._solver.step(*self._args)
-        self._warm = True

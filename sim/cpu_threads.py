@@ -12,8 +12,12 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from typing import TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 MAX_THREADS = 8
 ENV = "TISSUE_MPPI_CPU_THREADS"
@@ -22,11 +26,14 @@ _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
 _pool_lock = threading.Lock()
 _loaded: set[Hashable] = set()  # launches that ran once in one piece (Warp loads a kernel's module on its first one)
+# in_parallel's tasks have a pool of their own: a task may call over_worlds, which waits on the worlds' pool
+_task_pool: ThreadPoolExecutor | None = None
+_task_pool_size = 0
 
 
-def _forget_pool() -> None:  # a forked child has none of the parent's threads: it starts its own pool
-    global _pool, _pool_size
-    _pool, _pool_size = None, 0
+def _forget_pool() -> None:  # a forked child has none of the parent's threads: it starts its own pools
+    global _pool, _pool_size, _task_pool, _task_pool_size
+    _pool, _pool_size, _task_pool, _task_pool_size = None, 0, None, 0
 
 
 if hasattr(os, "register_at_fork"):
@@ -81,3 +88,31 @@ def over_worlds(num_worlds: int, launch: Callable[[int, int], None], key: Hashab
     for e in errors:
         if e is not None:
             raise e
+
+
+def in_parallel(items: Sequence[T], fn: Callable[[T], R], key: Hashable) -> list[R]:
+    """``[fn(item) for item in items]``, the items on threads of their own (the first on this thread), for work
+    that is independent per item and spends its time in CPU kernel launches (Warp releases the GIL in them).
+    ``key`` names the work: its first call runs the items one after another, so that Warp loads every kernel
+    module it launches once, on this thread. An exception in any item is raised here."""
+    global _task_pool, _task_pool_size
+    if len(items) < 2 or key not in _loaded:
+        out = [fn(item) for item in items]
+        _loaded.add(key)
+        return out
+    with _pool_lock:
+        if _task_pool is None or _task_pool_size < len(items) - 1:
+            if _task_pool is not None:
+                _task_pool.shutdown(wait=False)
+            _task_pool = ThreadPoolExecutor(len(items) - 1, thread_name_prefix="tissue-mppi-tasks")
+            _task_pool_size = len(items) - 1
+        pool = _task_pool
+    futures = [pool.submit(fn, item) for item in items[1:]]
+    try:
+        first = fn(items[0])
+    finally:
+        errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
+    return [first] + [f.result() for f in futures]

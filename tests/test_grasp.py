@@ -90,14 +90,16 @@ def test_with_no_set_predicted_to_reach_the_preselected_grasp_stays_first_unless
     assert sel._keep_preselected([score(6.62), unsafe])[0] is not unsafe
 
 
+TWO_GRIPPERS = {
+    "scene": "triangulation",
+    "targets": [{"point": [-0.05417, -0.06483, 0.028], "goal_offset_mm": [-3.3, -3.6, 0.0]},
+                {"point": [-0.03718, 0.05721, 0.06412], "goal_offset_mm": [-5.1, 1.8, -1.4]}],
+    "safety": {"strain_limit": 0.25, "force_limit_n": 8.0},
+}  # fmt: skip
+
+
 def test_two_grippers_are_chosen_in_pairs():
-    data = {
-        "scene": "triangulation",
-        "targets": [{"point": [-0.05417, -0.06483, 0.028], "goal_offset_mm": [-3.3, -3.6, 0.0]},
-                    {"point": [-0.03718, 0.05721, 0.06412], "goal_offset_mm": [-5.1, 1.8, -1.4]}],
-        "safety": {"strain_limit": 0.25, "force_limit_n": 8.0},
-    }  # fmt: skip
-    scene, plant, task, cfg = build_scenario(parse_scenario(data))
+    scene, plant, task, cfg = build_scenario(parse_scenario(TWO_GRIPPERS))
     config = GraspConfig(candidates=10, local_candidates=0, pair_top=2, substeps=2, iterations=2, plan_steps=6)
     ranked = GraspSelector(scene, task, plant.state, config).select()
     assert all(s.points.shape == (2, 3) for s in ranked)
@@ -148,9 +150,10 @@ def test_the_monitored_tets_of_a_copy_are_the_scenes(sideways):
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
 def test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches(monkeypatch):
-    """On CUDA the servo's step is captured once and replayed (control.grasp._GraphStep); the scores must be those of
-    plain launches (the parallel schedule is deterministic), and the graph must have been used."""
+    """On CUDA the servo's step is captured once and replayed (control.grasp_batch._GraphStep); the scores must be
+    those of plain launches (the parallel schedule is deterministic), and the graph must have been used."""
     import control.grasp as grasp
+    import control.grasp_batch as batch
 
     scene, plant, task, cfg = build_scenario(parse_scenario({**SIDEWAYS, "run": {"device": "cuda"}}))
     sel = GraspSelector(scene, task, plant.state, GraspConfig(candidates=6, local_candidates=2, refine=0),
@@ -158,11 +161,37 @@ def test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches(monkeypat
     sets = grasp.candidate_points(scene, 6, task.rest_points)[:, None]
     captured = []
     launch = wp.capture_launch
-    monkeypatch.setattr(grasp.wp, "capture_launch", lambda g: (captured.append(g), launch(g))[1])
+    monkeypatch.setattr(batch.wp, "capture_launch", lambda g: (captured.append(g), launch(g))[1])
     with_graph = sel.score(sets)
     assert captured, "the servo never replayed a graph"
-    monkeypatch.setattr(grasp._GraphStep, "graphs", False)
+    monkeypatch.setattr(batch._GraphStep, "graphs", False)
     plain = sel.score(sets)
     for a, b in zip(with_graph, plain, strict=True):
         np.testing.assert_allclose(a.final_error, b.final_error, atol=1e-6)
         assert a.peak_strain == pytest.approx(b.peak_strain, abs=1e-6)
+
+
+@pytest.mark.parametrize("scenario", ["sideways", "triangulation"])
+def test_a_batch_split_among_cpu_threads_scores_as_one_piece(scenario, monkeypatch):
+    """On the CPU a batch's copies step in chunks on threads of their own (control.grasp_batch): the copies never
+    interact, so every score must be the one-thread score bit for bit, for one gripper and for two."""
+    import sim.cpu_threads as ct
+
+    spec = SIDEWAYS if scenario == "sideways" else TWO_GRIPPERS
+    scene, plant, task, cfg = build_scenario(parse_scenario(spec))
+    config = GraspConfig(candidates=6, local_candidates=0, refine=0, pair_top=2, substeps=2, iterations=2, plan_steps=6)
+    sel = GraspSelector(scene, task, plant.state, config, rate_limit=cfg.rate_limit)
+    sets = np.array([s.points for s in sel.select()])  # (C, G, 3), the preselected set among them
+    assert len(sets) >= 5
+    out = {}
+    for n in (1, 2, 3):
+        monkeypatch.setenv(ct.ENV, str(n))
+        for _ in range(2):  # the first call of a split runs its chunks one after another (the modules' load)
+            out[n] = sel.score(sets)
+    for n in (2, 3):
+        for a, b in zip(out[1], out[n], strict=True):
+            np.testing.assert_array_equal(a.final_error, b.final_error)
+            np.testing.assert_array_equal(a.displacement, b.displacement)
+            assert (a.peak_strain, a.peak_force, a.score) == (b.peak_strain, b.peak_force, b.score)
+    errors = [s.final_error.max() for s in out[1]]
+    assert max(errors) - min(errors) > 1e-4  # the copies differ: a chunk scored as another would show
