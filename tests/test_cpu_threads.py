@@ -139,3 +139,25 @@ def test_a_forked_child_launches_with_a_pool_of_its_own(monkeypatch):
         os.waitpid(pid, 0)
         pytest.fail("the forked child's split launch did not finish in 60 s")
     assert os.waitstatus_to_exitcode(done[1]) == 0
+
+
+def test_in_parallel_keeps_the_order_runs_on_threads_and_raises_a_failed_item(monkeypatch):
+    import threading
+
+    seen = []
+
+    def work(i: int) -> int:
+        seen.append((i, threading.current_thread().name))
+        if i == 3:
+            raise RuntimeError("item 3 failed")
+        return 10 * i
+
+    assert ct.in_parallel([0, 1, 2], work, key="test-tasks") == [0, 10, 20]  # first call: one after another
+    assert {name for _, name in seen} == {threading.current_thread().name}
+    seen.clear()
+    assert ct.in_parallel([0, 1, 2], work, key="test-tasks") == [0, 10, 20]
+    names = dict(seen)
+    assert names[0] == threading.current_thread().name and all(n.startswith("tissue-mppi-tasks") for n in
+                                                              (names[1], names[2]))  # fmt: skip
+    with pytest.raises(RuntimeError, match="item 3 failed"):
+        ct.in_parallel([0, 3], work, key="test-tasks")
