@@ -8,7 +8,8 @@ grasp radius: a jaw on the target would hold the very tissue to be positioned an
 of them, plus the scenario's own grasp.
 
 Scoring (``GraspSelector.score``): every candidate grasp set (one point per gripper) is one copy of the tissue
-in a replica model (``control.replicas``), all copies simulated in one batch with the predictor's material and
+in a replica model (``control.replicas``), all copies simulated in one batch (in chunks, one per CPU thread, on the
+CPU: ``control.grasp_batch``) with the predictor's material and
 the plant's physics (its original rest shape and gravity, from the plant's current state, each copy settled on its
 own grasp first; ``gravity`` off: the plant's state as the rest shape and no gravity, as MPPI's rollouts, which makes
 a lobe lifted against its weight look gentler than it is). Every set is scored with a cheap solver (``substeps`` x
