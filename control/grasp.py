@@ -344,8 +344,10 @@ class GraspSelector:
         self._phases[key] = self._phases.get(key, 0.0) + value
 
     def _monitored(self, grasped: np.ndarray) -> np.ndarray:
-        """(T,) bool mesh order: ``Scene.strain_monitored_tets`` of the clamps and these grasped nodes, with the
-        clamps' distances computed once per selector (thousands of tets, hundreds of clamped nodes, 257 copies)."""
+        """(T,) bool mesh order: ``Scene.strain_monitored_tets`` of the clamps and these grasped nodes. The clamps'
+        part is computed once per selector, and per node the tets whose centre lies within the exclusion radius
+        (hundreds of copies share a few hundred grasped nodes: 0.25 s for the GPU's 321 sets before, one box test
+        and distance pass per set)."""
         sc = self.scene
         if self._fixed_distance is None:
             tets = sc.mesh.tets
@@ -357,13 +359,14 @@ class GraspSelector:
             for i in range(0, len(fixed), 64):  # chunks: (T, 64) at a time
                 d = np.linalg.norm(self._centres[:, None] - fixed[None, i : i + 64], axis=2).min(axis=1)
                 self._fixed_distance = np.minimum(self._fixed_distance, d)
-        held = sc.mesh.nodes[np.unique(grasped)]
-        d, r = self._fixed_distance, sc.strain_exclusion_radius
-        if len(held):  # only tets in the held nodes' box grown by r can come nearer than r (the same mask, 30x faster)
-            box = np.flatnonzero(np.all((self._centres >= held.min(0) - r) & (self._centres <= held.max(0) + r), 1))
-            d = d.copy()
-            d[box] = np.minimum(d[box], np.linalg.norm(self._centres[box, None] - held[None], axis=2).min(axis=1))
-        far = self._tissue & (d >= r)
+            self._far_from_clamps = self._tissue & (self._fixed_distance >= sc.strain_exclusion_radius)
+            self._near_node: dict[int, np.ndarray] = {}  # node -> the tets within the radius of it
+        far = self._far_from_clamps.copy()
+        for node in np.unique(grasped).tolist():
+            if node not in self._near_node:
+                d = np.linalg.norm(self._centres - sc.mesh.nodes[node], axis=1)
+                self._near_node[node] = np.flatnonzero(d < sc.strain_exclusion_radius)
+            far[self._near_node[node]] = False
         return far if far.any() else self._tissue
 
     def _tile(self, rep: Replicas, st: State) -> None:

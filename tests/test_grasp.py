@@ -141,11 +141,17 @@ def test_a_scenario_gripper_at_auto_is_selected_and_reaches_the_goal():
 
 
 def test_the_monitored_tets_of_a_copy_are_the_scenes(sideways):
-    """The selector's per-copy strain mask (the clamps' distances computed once) is Scene.strain_monitored_tets."""
-    scene, task, sel, _ = sideways
-    for p in candidate_points(scene, 6, task.rest_points):
-        nodes = scene.grasped_nodes(p)
-        np.testing.assert_array_equal(sel._monitored(nodes), scene.strain_monitored_tets(np.r_[nodes, scene.fixed]))
+    """The selector's per-copy strain mask (the clamps' part once, each node's near tets cached) is
+    Scene.strain_monitored_tets, on the patch and on the liver (tissue nodes, ligaments), for one and two grasps."""
+    target = {"point": [-0.045, -0.02, 0.07], "goal_offset_mm": [0.0, 0.0, 10.0]}
+    liver = build_scenario(parse_scenario({"scene": "liver", "targets": [target]}))
+    liver_sel = GraspSelector(liver[0], liver[2], liver[1].state, GraspConfig(candidates=4))
+    for scene, task, sel in ((sideways[0], sideways[1], sideways[2]), (liver[0], liver[2], liver_sel)):
+        held = [scene.grasped_nodes(p) for p in candidate_points(scene, 6, task.rest_points)]
+        for nodes in held + [np.r_[held[0], held[1]], held[2]]:  # the last: cached nodes again
+            expected = scene.strain_monitored_tets(np.r_[nodes, scene.fixed])
+            assert 0 < expected.sum() < len(expected)
+            np.testing.assert_array_equal(sel._monitored(nodes), expected)
 
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
