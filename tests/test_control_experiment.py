@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import control.experiment as experiment
 from control.experiment import Protocol, run_protocol, write_report
 from control.runner import RunResult
@@ -31,6 +33,9 @@ def test_report_has_tables_machine_and_figures(tmp_path):
     report = write_report(results, p, tmp_path, elapsed_s=60.0, load=(1.0, 2.0))
     text = report.read_text()
     assert "CPU (" in text and "Load average" in text
+    # the code that ran: this checkout's commit (a hex hash, "+changes" where tracked files differ from it; "unknown"
+    # outside a git checkout)
+    assert re.search(r"Code: commit ([0-9a-f]{7,}(\+changes)?|unknown)\. ", text), text[:400]
     assert "| **all 8** | 8/8 (100%)" in text
     assert "| plain | 3/4 (75%)" in text
     assert "| 300 (paper, GPU) | 93% | 72 | 0.59 |" in text

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from control.experiment import load_note, machine_description
+from control.experiment import code_commit, load_note, machine_description
 from control.grasp import GraspConfig, GraspSelector
 from control.runner import build_scenario, run_scenario
 from control.scenario import parse_scenario
@@ -293,19 +293,12 @@ def main() -> None:
     t0 = time.perf_counter()
     recs = {"select": part_select, "hidden": part_hidden}[a.part](a)
     doc = {"part": a.part, "machine": machine_description(a.device), "device": a.device, "load": load_note(),
-           "wall_s": time.perf_counter() - t0, "commit": _commit(), "quick": a.quick, "runs": recs}  # fmt: skip
+           "wall_s": time.perf_counter() - t0, "commit": code_commit(), "quick": a.quick, "runs": recs}  # fmt: skip
     suffix = "_quick" if a.quick else ("" if a.device == "cpu" else f"_{a.device.split(':')[0]}")
     suffix += "_fine" if a.fine else ""
     path = a.out / f"grasp_{a.part}{suffix}.json"
     path.write_text(json.dumps(doc, indent=1))
     print(f"wrote {path}")
-
-
-def _commit() -> str:
-    import subprocess
-
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          cwd=HERE).stdout.strip()  # fmt: skip
 
 
 if __name__ == "__main__":

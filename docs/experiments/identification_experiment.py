@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from control.experiment import load_note, machine_description
+from control.experiment import code_commit, load_note, machine_description
 from control.identify import Identifier, IdentifyConfig, with_inclusion
 from control.identify_loop import IdentifyingController, ObservationNoise
 from control.mppi import MPPI
@@ -360,22 +360,12 @@ def main() -> None:
             "step": part_step}[a.part](a)  # fmt: skip
     wall = time.perf_counter() - t0
     doc = {"part": a.part, "machine": machine_description(a.device), "device": a.device, "load": load_note(),
-           "wall_s": wall, "commit": _commit(), "quick": a.quick, "runs": recs}  # fmt: skip
+           "wall_s": wall, "commit": code_commit(), "quick": a.quick, "runs": recs}  # fmt: skip
     suffix = "_quick" if a.quick else ("" if a.device == "cpu" else f"_{a.device.split(':')[0]}")
     suffix += "_fine" if a.fine else ""
     path = a.out / f"identification_{a.part}{suffix}.json"
     path.write_text(json.dumps(doc, indent=1))
     print(f"wrote {path} ({wall:.0f} s)")
-
-
-def _commit() -> str:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=HERE).stdout.strip()  # fmt: skip
-    except OSError:
-        return "?"
 
 
 if __name__ == "__main__":
