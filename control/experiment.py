@@ -179,8 +179,9 @@ def machine_description(device: str) -> str:
 
 
 def code_commit() -> str:
-    """The short commit of this checkout (with "+changes" if files tracked by git differ from it), or "unknown"
-    where git or the repository is missing (an installed package)."""
+    """The short commit of this checkout (with "+changes" if its tracked code differs from it: Python files and
+    TOML, so that one experiment part's fresh JSON does not mark the next part's code as changed), or "unknown" where
+    git or the repository is missing (an installed package)."""
     import subprocess
 
     here = Path(__file__).resolve().parent
@@ -189,7 +190,7 @@ def code_commit() -> str:
         head = run("rev-parse", "--short", "HEAD")
         if head.returncode != 0:
             return "unknown"
-        dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip()
+        dirty = run("status", "--porcelain", "--untracked-files=no", "--", "*.py", "*.toml").stdout.strip()
         return head.stdout.strip() + ("+changes" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
