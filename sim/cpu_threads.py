@@ -3,7 +3,8 @@
 Warp runs a CPU kernel's threads one after another on the calling core, and releases Python's GIL while it runs
 (measured: two threads each launching a kernel on the 2-core CPU took half the time of the two launches in a row).
 Worlds are independent, so a launch over W worlds split into contiguous chunks, each launched from its own thread on
-views of the per-world arrays, uses the machine's cores and gives the same result bit for bit.
+views of the per-world arrays, uses the machine's cores and gives the same result bit for bit (``over_worlds``).
+``in_parallel`` runs other independent work items the same way, e.g. grasp selection's chunks of copies.
 
 ``TISSUE_MPPI_CPU_THREADS`` sets the number of threads (default: the cores, at most ``MAX_THREADS``; 1: no threads).
 """
