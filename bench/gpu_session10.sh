@@ -45,11 +45,13 @@ fi
 if [[ $MODE == bench || $MODE == app ]]; then  # app: section (4) alone, on a machine warm from an earlier call
 if [[ $MODE == bench ]]; then
   if [[ $DEV != cpu ]]; then
-    echo "=== 0. CUDA tests: the screened strain peaks, the fused step's epilogue ($(el)s)"
+    echo "=== 0. CUDA tests: the screened strain peaks, the fused step's epilogue, the grasp servo's graph ($(el)s)"
     timeout --kill-after=10 120 python3 -m pytest -q -p no:cacheprovider -rs \
       "tests/test_peaks.py::test_screened_strain_peaks_are_the_unscreened_ones_on_cuda" \
       "tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda" \
-      "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda" 2>&1 | tee "$OUT/pytest.txt" | tail -n 4
+      "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda" \
+      "tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches" 2>&1 \
+      | tee "$OUT/pytest.txt" | tail -n 4
   fi
   echo "=== 1. coarse liver, M = $M: lanes per world ($(el)s)"
   SCH=(); for b in "${LANES[@]}"; do SCH+=("fused_shared_fast:$b"); done
