@@ -193,7 +193,7 @@ class GraspSelector:
         self.G = len(self.preselected)
         self.last_timing: dict[str, float] = {}
         self._phases: dict[str, float] = {}
-        self._fixed_distance: np.ndarray | None = None  # per mesh tet: distance to the nearest clamped node
+        self._far_from_clamps: np.ndarray | None = None  # per mesh tet: monitored as far as the clamps go
 
     # ------------------------------------------------------------------ one batch
     def score(self, sets: np.ndarray, solver: tuple[int, int] | None = None) -> list[GraspScore]:
@@ -349,17 +349,17 @@ class GraspSelector:
         (hundreds of copies share a few hundred grasped nodes: 0.25 s for the GPU's 321 sets before, one box test
         and distance pass per set)."""
         sc = self.scene
-        if self._fixed_distance is None:
+        if self._far_from_clamps is None:
             tets = sc.mesh.tets
             self._centres = sc.mesh.nodes[tets].mean(axis=1)
             self._tissue = (np.ones(len(tets), bool) if sc.tissue_nodes is None
                             else np.all(np.isin(tets, sc.tissue_nodes), axis=1))  # fmt: skip
             fixed = sc.mesh.nodes[np.unique(sc.fixed)]
-            self._fixed_distance = np.full(len(tets), np.inf)
+            fixed_distance = np.full(len(tets), np.inf)  # per mesh tet: distance to the nearest clamped node
             for i in range(0, len(fixed), 64):  # chunks: (T, 64) at a time
                 d = np.linalg.norm(self._centres[:, None] - fixed[None, i : i + 64], axis=2).min(axis=1)
-                self._fixed_distance = np.minimum(self._fixed_distance, d)
-            self._far_from_clamps = self._tissue & (self._fixed_distance >= sc.strain_exclusion_radius)
+                fixed_distance = np.minimum(fixed_distance, d)
+            self._far_from_clamps = self._tissue & (fixed_distance >= sc.strain_exclusion_radius)
             self._near_node: dict[int, np.ndarray] = {}  # node -> the tets within the radius of it
         far = self._far_from_clamps.copy()
         for node in np.unique(grasped).tolist():

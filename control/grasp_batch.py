@@ -14,17 +14,14 @@ import numpy as np
 import warp as wp
 
 from control.replicas import CopyGrasp, Replicas
-from sim.cpu_threads import cpu_threads, in_parallel
+from sim.cpu_threads import cpu_threads, in_parallel, world_chunks
 from sim.solver import XPBDSolver, reset_worlds
 from sim.types import Control, Model, State, make_state
 
 
 def chunk_bounds(copies: int, device: str) -> list[tuple[int, int]]:
     """Contiguous copy ranges ``[c0, c1)``: one on CUDA, one per CPU thread (``sim.cpu_threads``) on the CPU."""
-    parts = 1 if wp.get_device(device).is_cuda else max(1, min(cpu_threads(), copies))
-    q, r = divmod(copies, parts)
-    bounds = np.cumsum([0] + [q + (1 if i < r else 0) for i in range(parts)])
-    return list(zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True))
+    return world_chunks(copies, 1 if wp.get_device(device).is_cuda else cpu_threads())
 
 
 class CopyChunk:

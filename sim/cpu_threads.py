@@ -11,6 +11,7 @@ views of the per-world arrays, uses the machine's cores and gives the same resul
 
 from __future__ import annotations
 
+import functools
 import os
 import threading
 from collections.abc import Callable, Hashable, Sequence
@@ -23,22 +24,19 @@ R = TypeVar("R")
 MAX_THREADS = 8
 ENV = "TISSUE_MPPI_CPU_THREADS"
 
-_pool: ThreadPoolExecutor | None = None
-_pool_size = 0
 _pool_lock = threading.Lock()
-_loaded: set[Hashable] = set()  # launches that ran once in one piece (Warp loads a kernel's module on its first one)
-# in_parallel's tasks have a pool of their own: a task may call over_worlds, which waits on the worlds' pool
-_task_pool: ThreadPoolExecutor | None = None
-_task_pool_size = 0
+# one pool per kind of work: over_worlds' chunks ("worlds") and in_parallel's items ("tasks"), so that a task may call
+# over_worlds without waiting on its own pool's threads
+_pools: dict[str, tuple[ThreadPoolExecutor, int]] = {}
+_loaded: set[Hashable] = set()  # work that ran once in one piece (Warp loads a kernel's module on its first launch)
 
 
-def _forget_pool() -> None:  # a forked child has none of the parent's threads: it starts its own pools
-    global _pool, _pool_size, _task_pool, _task_pool_size
-    _pool, _pool_size, _task_pool, _task_pool_size = None, 0, None, 0
+def _forget_pools() -> None:  # a forked child has none of the parent's threads: it starts its own pools
+    _pools.clear()
 
 
 if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pool)
+    os.register_at_fork(after_in_child=_forget_pools)
 
 
 def cpu_threads() -> int:
@@ -66,29 +64,37 @@ def world_chunks(num_worlds: int, parts: int) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:], strict=True))
 
 
-def over_worlds(num_worlds: int, launch: Callable[[int, int], None], key: Hashable) -> None:
-    """Call ``launch(w0, w1)`` for chunks of the worlds, one per thread (the first chunk on this thread), and wait
-    for all; an exception in any chunk is raised here. ``key`` names the launch: its first call runs in one piece,
-    so that Warp loads the kernel's module once, on this thread."""
-    global _pool, _pool_size
-    n = cpu_threads()
-    if n <= 1 or num_worlds < 2 or key not in _loaded:
-        launch(0, num_worlds)
-        _loaded.add(key)
-        return
-    chunks = world_chunks(num_worlds, n)
+def _run(pool_name: str, calls: Sequence[Callable[[], R]]) -> list[R]:
+    """Every call's result, in order: the first call on this thread, the others on the pool ``pool_name`` (grown to
+    ``len(calls) - 1`` workers); an exception in any call is raised here once all have ended."""
     with _pool_lock:
-        if _pool is None or _pool_size < n - 1:
-            _pool, _pool_size = ThreadPoolExecutor(n - 1, thread_name_prefix="tissue-mppi-worlds"), n - 1
-        pool = _pool
-    futures = [pool.submit(launch, w0, w1) for w0, w1 in chunks[1:]]
+        pool, size = _pools.get(pool_name, (None, 0))
+        if pool is None or size < len(calls) - 1:
+            if pool is not None:
+                pool.shutdown(wait=False)
+            pool = ThreadPoolExecutor(len(calls) - 1, thread_name_prefix=f"tissue-mppi-{pool_name}")
+            _pools[pool_name] = (pool, len(calls) - 1)
+    futures = [pool.submit(call) for call in calls[1:]]
     try:
-        launch(*chunks[0])
+        first = calls[0]()
     finally:
         errors = [f.exception() for f in futures]
     for e in errors:
         if e is not None:
             raise e
+    return [first] + [f.result() for f in futures]
+
+
+def over_worlds(num_worlds: int, launch: Callable[[int, int], None], key: Hashable) -> None:
+    """Call ``launch(w0, w1)`` for chunks of the worlds, one per thread (the first chunk on this thread), and wait
+    for all; an exception in any chunk is raised here. ``key`` names the launch: its first call runs in one piece,
+    so that Warp loads the kernel's module once, on this thread."""
+    n = cpu_threads()
+    if n <= 1 or num_worlds < 2 or key not in _loaded:
+        launch(0, num_worlds)
+        _loaded.add(key)
+        return
+    _run("worlds", [functools.partial(launch, w0, w1) for w0, w1 in world_chunks(num_worlds, n)])
 
 
 def in_parallel(items: Sequence[T], fn: Callable[[T], R], key: Hashable) -> list[R]:
@@ -96,24 +102,17 @@ def in_parallel(items: Sequence[T], fn: Callable[[T], R], key: Hashable) -> list
     that is independent per item and spends its time in CPU kernel launches (Warp releases the GIL in them).
     ``key`` names the work: its first call runs the items one after another, so that Warp loads every kernel
     module it launches once, on this thread. An exception in any item is raised here."""
-    global _task_pool, _task_pool_size
     if len(items) < 2 or key not in _loaded:
         out = [fn(item) for item in items]
         _loaded.add(key)
         return out
-    with _pool_lock:
-        if _task_pool is None or _task_pool_size < len(items) - 1:
-            if _task_pool is not None:
-                _task_pool.shutdown(wait=False)
-            _task_pool = ThreadPoolExecutor(len(items) - 1, thread_name_prefix="tissue-mppi-tasks")
-            _task_pool_size = len(items) - 1
-        pool = _task_pool
-    futures = [pool.submit(fn, item) for item in items[1:]]
-    try:
-        first = fn(items[0])
-    finally:
-        errors = [f.exception() for f in futures]
-    for e in errors:
-        if e is not None:
-            raise e
-    return [first] + [f.result() for f in futures]
+    return _run("tasks", [functools.partial(fn, item) for item in items])
+
+
+def cut_with_worlds(entries: Sequence[int], num_worlds: int) -> list[bool] | None:
+    """How arrays of per-world values (a material: ``entries`` values each, world w taking entry w % entries) go
+    with a split of ``num_worlds`` worlds: True where an array has one entry per world (cut with the worlds),
+    False where it has one for all (passed whole); None where any other count forbids a split."""
+    if any(e not in (1, num_worlds) for e in entries):
+        return None
+    return [e == num_worlds > 1 for e in entries]

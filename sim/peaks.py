@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.cpu_threads import over_worlds
+from sim.cpu_threads import cut_with_worlds, over_worlds
 from sim.elements import (
     deformation_gradient,
     elastic_corner_forces,
@@ -308,15 +308,14 @@ class WorldPeaks:
         dev = wp.get_device(self.model.device)
         if dev.is_cpu and self.block_dim == 1:  # one thread per world, the worlds split among the cores
             material = (self.model.youngs_modulus, self.model.poisson_ratio)
-            counts = {a.shape[0] for a in material}
-            cut = [a.shape[0] == W > 1 for a in material]  # a material per world is cut with the worlds
+            cut = cut_with_worlds([a.shape[0] for a in material], W)  # a material per world is cut with the worlds
 
             def launch(w0: int, w1: int) -> None:
-                part = [a[w0:w1] if c else a for a, c in zip(material, cut, strict=True)]
+                part = [a[w0:w1] if c else a for a, c in zip(material, cut or (False, False), strict=True)]
                 wp.launch(world_peaks_serial, dim=w1 - w0, device=dev,
                           inputs=[self.inputs(peak_strain[w0:w1], peak_force[w0:w1], *part), x[w0:w1]])  # fmt: skip
 
-            if W > 1 and counts <= {1, W}:  # (world w takes entry w % P: any other count runs in one piece)
+            if W > 1 and cut is not None:
                 over_worlds(W, launch, ("world_peaks_serial", str(dev)))
             else:
                 launch(0, W)

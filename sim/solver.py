@@ -15,7 +15,7 @@ import numpy as np
 import warp as wp
 
 from sim import kernels
-from sim.cpu_threads import over_worlds
+from sim.cpu_threads import cut_with_worlds, over_worlds
 from sim.launch import kernel_inputs
 from sim.peaks import WorldPeaks
 from sim.types import Control, Model, State
@@ -23,6 +23,7 @@ from sim.types import Control, Model, State
 SOLVER_METHODS = ("gauss_seidel", "jacobi")
 # the serial step kernel's per-world arrays (W, ...): a chunk of worlds gets views of their rows
 _PER_WORLD = ("gripper_start", "gripper_end", "x", "v", "x_prev", "lambdas")
+_MATERIAL = ("youngs", "poisson")  # W entries: cut with the worlds too (cut_with_worlds)
 SCHEDULES = ("serial", "parallel", "fused")
 
 
@@ -240,15 +241,15 @@ class XPBDSolver:
             serial = kernels.step_worlds_serial
             # a material per world (identification's hypotheses: W entries) is cut with the worlds; one entry is
             # every world's; any other count (world w takes entry w % P) runs in one piece
-            per_world = _PER_WORLD + tuple(k for k in ("youngs", "poisson") if args[k].shape[0] == W > 1)
-            whole = any(args[k].shape[0] not in (1, W) for k in ("youngs", "poisson"))
+            cut = cut_with_worlds([args[k].shape[0] for k in _MATERIAL], W)
+            per_world = _PER_WORLD + (tuple(k for k, c in zip(_MATERIAL, cut, strict=True) if c) if cut else ())
 
             def launch(w0: int, w1: int) -> None:
                 # (an empty array, e.g. no grippers, is passed whole: Warp refuses to slice it, and nothing reads it)
                 part = {k: (a[w0:w1] if k in per_world and a.size else a) for k, a in args.items()}
                 wp.launch(serial, dim=w1 - w0, inputs=kernel_inputs(serial, **part), device=m.device)
 
-            if W > 1 and not whole and wp.get_device(m.device).is_cpu:  # (CUDA launches are asynchronous already)
+            if W > 1 and cut is not None and wp.get_device(m.device).is_cpu:  # (CUDA launches are asynchronous)
                 over_worlds(W, launch, ("step_worlds_serial", str(m.device)))
             else:
                 launch(0, W)
