@@ -42,9 +42,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from control.grasp_batch import CopyChunk, chunk_bounds, each_chunk
+from control.grasp_batch import CopyChunk, each_chunk
 from control.grasp_candidates import candidate_points
-from control.replicas import CopyGrasp, Replicas, copy_world, model_tet_order
+from control.replicas import CopyGrasp, Replicas, copy_chunks, copy_world, model_tet_order
 from control.settings import setting, validate
 from control.task import Task
 from sim.scenes import Scene
@@ -224,7 +224,7 @@ class GraspSelector:
         # the strain and force are measured with the predictor's material on the plant's physics: with gravity that
         # is the copies' own model (building a second replica model of hundreds of copies cost as much again)
         chunks = [CopyChunk(self._sim, self._measure, grasps, mon, b, grip0, substeps, iterations, self.device)
-                  for b in chunk_bounds(C, self.device)]  # fmt: skip
+                  for b in copy_chunks(C, self.device)]  # fmt: skip
         axes = np.eye(3)[:2] if sc.planar else np.eye(3)
         D = len(axes)
         P = task.num_points

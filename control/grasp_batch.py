@@ -14,14 +14,9 @@ import numpy as np
 import warp as wp
 
 from control.replicas import CopyGrasp, Replicas
-from sim.cpu_threads import cpu_threads, in_parallel, world_chunks
+from sim.cpu_threads import in_parallel
 from sim.solver import XPBDSolver, reset_worlds
 from sim.types import Control, Model, State, make_state
-
-
-def chunk_bounds(copies: int, device: str) -> list[tuple[int, int]]:
-    """Contiguous copy ranges ``[c0, c1)``: one on CUDA, one per CPU thread (``sim.cpu_threads``) on the CPU."""
-    return world_chunks(copies, 1 if wp.get_device(device).is_cuda else cpu_threads())
 
 
 class CopyChunk:

@@ -56,11 +56,12 @@ import numpy as np
 import warp as wp
 
 from control.plant import PLANT_ITERATIONS, PLANT_SUBSTEPS
-from control.replicas import Replicas, copy_world, model_tet_order
+from control.replicas import Replicas, copy_chunks, copy_world, model_tet_order
 from control.settings import setting, validate
+from sim.cpu_threads import in_parallel
 from sim.scenes import Scene
 from sim.solver import XPBDSolver, reset_worlds
-from sim.types import Control, State, make_state
+from sim.types import Control, Model, State, make_state
 
 PARAMETERS = ("youngs_modulus", "attachment", "inclusion")
 CHAOS_RATIO, CHAOS_FLOOR = 10.0, 1e-7  # a probe's change over the smooth one's, + m: a chaotic coordinate
@@ -205,6 +206,44 @@ def _probe_offsets(copies: int, n: int) -> np.ndarray:
     return np.repeat(((k // 2 + 1) * np.where(k % 2 == 0, 1.0, -1.0))[:, None], n, axis=1)
 
 
+class _Replay:
+    """Hypotheses ``h0..h1`` of the replay: R worlds of the base model that differ in E (``copies`` False), or R
+    copies in one world that differ in their stiffness field (``control.replicas``); their solver, state and
+    gripper targets."""
+
+    def __init__(self, base: Model, bounds: tuple[int, int], copies: bool, youngs: float, substeps: int,
+                 iterations: int) -> None:  # fmt: skip
+        self.h0, self.h1 = bounds
+        R = self.h1 - self.h0
+        self.rep = Replicas(base, R) if copies else None
+        self.model = self.rep.model if copies else base.with_material(youngs_modulus=np.full(R, youngs))
+        self.state = make_state(self.model, 1 if copies else R)
+        # the default schedule: on CUDA the fused one (a world or a few copies per thread block)
+        self.solver = XPBDSolver(self.model, substeps=substeps, iterations=iterations)
+        self.control = Control(wp.zeros(self.state.gripper_positions.shape, dtype=wp.vec3, device=base.device))
+        self.N, self.G = base.num_nodes, base.num_grippers
+
+    def __call__(self, prev: State, command: np.ndarray, youngs: np.ndarray, fields: np.ndarray | None,
+                 dt: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """From the one-world base state ``prev``, one step of ``dt`` s toward gripper targets ``command`` (G, 3)
+        float32 m with every hypothesis's E ``youngs`` (R_all,) Pa, or (copies) its field ``fields`` (R_all, T)
+        in base tet order: this chunk's node positions (R, N, 3) m and gripper forces (R, G, 3) N."""
+        R, part = self.h1 - self.h0, slice(self.h0, self.h1)
+        if self.rep is None:
+            self.model.youngs_modulus.assign(np.asarray(youngs[part], np.float32))
+            reset_worlds(prev, self.state)
+            self.control.gripper_targets.assign(np.tile(command, (R, 1, 1)))
+        else:
+            self.rep.set_tet_scale(fields[part])
+            self.rep.tile(prev, self.state)
+            self.control.gripper_targets.assign(np.tile(command, (R, 1))[None])
+        self.solver.step(self.state, self.state, self.control, dt)
+        force = self.solver.compute_diagnostics(self.state).gripper_force.numpy()
+        x = self.state.positions.numpy().reshape(R, self.N, 3)  # worlds or copies, hypothesis-major either way
+        f = force[:, : self.G] if self.rep is None else force[0, : R * self.G].reshape(R, self.G, 3)
+        return x, f
+
+
 # ---------------------------------------------------------------------------------------------------- identifier
 class Identifier:
     """Online identification of tissue stiffness from observed motion and gripper force (module docstring).
@@ -266,19 +305,13 @@ class Identifier:
         self._order = model_tet_order(self.base, scene.mesh.tets)  # base model tet i = mesh tet order[i]
         R = 1 + n + cfg.probe_copies
         # E alone: the hypotheses differ in E only, which is per world, so they are R worlds of the base model
-        # (on CUDA one thread block each, side by side); otherwise R copies in one world (control.replicas)
-        self.replicas = None if self.names == ["youngs_modulus"] else Replicas(self.base, R)
-        if self.replicas is None:
-            model = self.base.with_material(youngs_modulus=np.full(R, self.E0))
-            self._state = make_state(model, R)
-        else:
-            model = self.replicas.model
-            self._state = make_state(model, 1)
+        # (on CUDA one thread block each, side by side; on the CPU the step splits the worlds over the cores);
+        # otherwise R copies in one world (control.replicas), on the CPU in one chunk of copies per core
+        copies = self.names != ["youngs_modulus"]
+        bounds = copy_chunks(R, device) if copies else [(0, R)]
+        self._replays = [_Replay(self.base, b, copies, self.E0, cfg.substeps, cfg.iterations) for b in bounds]
+        self.replicas = [r.rep for r in self._replays] if copies else None
         self.hypotheses = R
-        # the default schedule: on CUDA the fused one (a world or a few copies per thread block)
-        self.solver = XPBDSolver(model, substeps=cfg.substeps, iterations=cfg.iterations)
-        self._model = model
-        self._control = Control(wp.zeros(self._state.gripper_positions.shape, dtype=wp.vec3, device=device))
         self._prev = make_state(self.base, 1)
         self._has_prev = False
         self.observed_nodes = self._observed_nodes()
@@ -361,21 +394,15 @@ class Identifier:
     def predict(self, command: np.ndarray, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Replay the remembered step with the gripper ``command`` (G, 3) m for R parameter vectors ``thetas``
         (R, n): predicted tracked positions (R, O, 3) m and gripper forces (R, G, 3) N."""
-        R, rep, N, G = self.hypotheses, self.replicas, self.base.num_nodes, self.base.num_grippers
+        R, G = self.hypotheses, self.base.num_grippers
         thetas = np.asarray(thetas, float).reshape(R, -1)
         cmd = np.asarray(command, np.float32).reshape(G, 3)
-        if rep is None:  # E alone: tet_scale(theta) is the nominal field times exp(theta), i.e. E0 exp(theta)
-            self._model.youngs_modulus.assign((self.E0 * np.exp(thetas[:, 0])).astype(np.float32))
-            reset_worlds(self._prev, self._state)
-            self._control.gripper_targets.assign(np.tile(cmd, (R, 1, 1)))
-        else:
-            rep.set_tet_scale(np.stack([self.tet_scale(t)[self._order] for t in thetas]))
-            rep.tile(self._prev, self._state)
-            self._control.gripper_targets.assign(np.tile(cmd, (R, 1))[None])
-        self.solver.step(self._state, self._state, self._control, self.dt)
-        force = self.solver.compute_diagnostics(self._state).gripper_force.numpy()
-        x = self._state.positions.numpy().reshape(R, N, 3)  # worlds or copies, hypothesis-major either way
-        f = force[:, :G] if rep is None else force[0, : R * G].reshape(R, G, 3)
+        # E alone: tet_scale(theta) is the nominal field times exp(theta), i.e. E0 exp(theta)
+        fields = None if self.replicas is None else np.stack([self.tet_scale(t)[self._order] for t in thetas])
+        replayed = in_parallel(self._replays, lambda r: r(self._prev, cmd, self.E0 * np.exp(thetas[:, 0]), fields,
+                                                          self.dt), ("identify", "replay"))  # fmt: skip
+        x = np.concatenate([y for y, _ in replayed])
+        f = np.concatenate([f for _, f in replayed])
         return x[:, self.observed_nodes].astype(np.float64), f.astype(np.float64)
 
     def update(self, command: np.ndarray, observation: Observation) -> Estimate:

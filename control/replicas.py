@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from sim.cpu_threads import cpu_threads, world_chunks
 from sim.types import Model, State, rest_gripper_positions
 
 wp.set_module_options({"enable_backward": False})
@@ -36,6 +37,12 @@ def copy_world(src: State, dst: State, world: int = 0) -> None:
                  (src.gripper_positions, dst.gripper_positions)):  # fmt: skip
         n = a.shape[1]
         wp.copy(b, a, dest_offset=0, src_offset=world * n, count=n)
+
+
+def copy_chunks(copies: int, device: str) -> list[tuple[int, int]]:
+    """Contiguous copy ranges ``[c0, c1)`` of a batch of copies: one on CUDA (one launch per colour over every
+    copy), one per CPU thread (``sim.cpu_threads``) on the CPU, where a world's copies step on one core."""
+    return world_chunks(copies, 1 if wp.get_device(device).is_cuda else cpu_threads())
 
 
 def model_tet_order(model: Model, mesh_tets: np.ndarray) -> np.ndarray:

@@ -155,6 +155,33 @@ def test_the_replay_at_the_plants_stiffness_is_the_plants_step_bit_for_bit(patch
     assert np.linalg.norm(f[1]) > 1.1 * np.linalg.norm(f[0])
 
 
+def test_copies_split_among_cpu_threads_replay_as_one_piece(patch, monkeypatch):
+    """E, the attachment-free patch's inclusion: the R = 5 copies in one chunk per CPU thread (1, 2 and 3 chunks)
+    replay bit for bit what one chunk does, every hypothesis with its own stiffness field."""
+    from sim import cpu_threads as ct
+
+    plant = Plant(patch)
+    for _ in range(2):
+        cmd = _pull(plant)
+        plant.step(cmd)
+    before, cmd = plant.state, _pull(plant)
+    out = {}
+    for n in (1, 2, 3):
+        monkeypatch.setenv(ct.ENV, str(n))
+        idf = Identifier(patch, IdentifyConfig(parameters=("youngs_modulus", "inclusion")),
+                         inclusion=(np.array([0.03, 0.0, 0.0]), 0.015), dt=plant.dt)  # fmt: skip
+        assert len(idf.replicas) == n and idf.hypotheses == 5
+        idf.remember(before)
+        thetas = np.linspace(-0.5, 0.5, 2 * idf.hypotheses).reshape(idf.hypotheses, 2)
+        for _ in range(2):  # the second call runs the chunks on threads (the first loads the kernels in one piece)
+            out[n] = idf.predict(cmd, thetas)
+    f = out[1][1]
+    assert np.all(np.abs(np.diff(np.linalg.norm(f, axis=2)[:, 0])) > 1e-4)  # every hypothesis its own force
+    for n in (2, 3):
+        np.testing.assert_array_equal(out[n][0], out[1][0])
+        np.testing.assert_array_equal(out[n][1], out[1][1])
+
+
 def _push_and_hold(patch, probe_copies: int, step_mm, push: int = 8, hold: int = 12):
     """Exact observations of a scripted move of the patch's gripper for ``push`` steps, then ``hold`` steps still,
     from a prior 0.4 x the plant's E: the estimates / true E (push + hold,) and the probes' largest position
