@@ -1,4 +1,4 @@
-"""Merge the runs of several ``tissue-mppi experiment`` calls into one report (``control.experiment.write_report``).
+"""Merge the runs of several ``tissue-mppi experiment`` calls into one report (``experiment_report.write_report``).
 
 A device call may split the protocol into parts (the patch with its seeds and sweep, then the liver and the
 triangulation) so that each has its own timeout; each part writes ``runs.json``. For every group of runs
@@ -18,6 +18,7 @@ import re
 from pathlib import Path
 
 import control.experiment as experiment
+import control.experiment_report as report
 from control.runner import RunResult
 from sim.warp_setup import configure_warp
 
@@ -50,14 +51,14 @@ def main() -> None:
     for part in a.parts:
         for key, runs in json.loads((part / "runs.json").read_text()).items():
             results.setdefault(key, [RunResult(**r, gripper_mm=[]) for r in runs])  # the first part wins
-    experiment.machine_description = lambda device: a.machine
+    report.machine_description = lambda device: a.machine
     protocol = experiment.Protocol(
         repeats=a.repeats, device=a.device, max_iterations=a.max_iterations, plain_repeats=a.plain_repeats,
         rollout_sweep=a.rollout_sweep, sweep_repeats=a.sweep_repeats, config=json.loads(a.config) if a.config else {},
         liver_repeats=a.liver_repeats, fine_liver=a.fine_liver,
     )  # fmt: skip
     load = (_load_average(a.parts[0] / "README.md")[0], _load_average(a.parts[-1] / "README.md")[1])
-    print(experiment.write_report(results, protocol, a.out, elapsed_s=60.0 * a.minutes, load=load))
+    print(report.write_report(results, protocol, a.out, elapsed_s=60.0 * a.minutes, load=load))
 
 
 if __name__ == "__main__":

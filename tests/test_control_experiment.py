@@ -5,7 +5,8 @@ from __future__ import annotations
 import re
 
 import control.experiment as experiment
-from control.experiment import Protocol, run_protocol, write_report
+from control.experiment import Protocol, run_protocol
+from control.experiment_report import write_report
 from control.runner import RunResult
 
 

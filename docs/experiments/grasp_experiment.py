@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from control.experiment import code_commit, load_note, machine_description
+from control.experiment_report import code_commit, load_note, machine_description
 from control.grasp import GraspConfig, GraspSelector
 from control.runner import build_scenario, run_scenario
 from control.scenario import parse_scenario

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from control.experiment import code_commit, load_note, machine_description
+from control.experiment_report import code_commit, load_note, machine_description
 from control.identify import Identifier, IdentifyConfig, with_inclusion
 from control.identify_loop import IdentifyingController, ObservationNoise
 from control.mppi import MPPI
