@@ -11,6 +11,8 @@ Phase 1 (``--minutes``) keeps the default pacing (the plant advances in real tim
 switches "As fast as possible" on. Memory is sampled every ``--sample-s`` s: this process's RSS (/proc) and its GPU
 memory (nvidia-smi's per-process figure; else the device's used memory from nvidia-smi, else Warp's free memory).
 A sample table goes to stdout as it runs; the short table is printed last; ``--out`` writes the samples (JSON).
+The CPU time of the session's loop thread, the render thread and the counting client's thread, and of the whole
+process (/proc, as a share of one core), says whether a thread holding Python's GIL starves the others.
 
     python -m bench.app_cuda --minutes 10 --fast-minutes 1 --out /tmp/app_cuda.json
     python -m bench.app_cuda --device cpu --minutes 0.5 --fast-minutes 0.25 --sample-s 5    # dry run on the CPU
@@ -32,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.app_fps import MeshCounter
+from bench.app_iteration import process_cpu, thread_cpu
 from sim.warp_setup import configure_warp
 
 
@@ -143,6 +146,8 @@ def main() -> None:
     setup_s = time.perf_counter() - t_start
 
     samples: list[dict] = []
+    # CPU seconds per thread (/proc): a thread near 100 % of a core while the others wait holds the GIL
+    threads = {"loop": s._thread.native_id, "render": render.native_id, "client": counter.native_id}
     own_switch_s = sys.getswitchinterval()
     phases = [("real time", True, args.minutes, own_switch_s)]
     for ms in args.fast_switch_ms:
@@ -161,7 +166,8 @@ def main() -> None:
                "autonomy_mesh_frames": counter.gated_mesh_frames, "autonomy_s": driver.autonomy_s,
                "switch_ms": 1e3 * sys.getswitchinterval(), "control_hz": snap.control_hz,
                "realtime_factor": snap.realtime_factor,
-               "ms_per_iteration": snap.ms_per_iteration, "runs": driver.runs}  # fmt: skip
+               "ms_per_iteration": snap.ms_per_iteration, "runs": driver.runs, "cpu_process_s": process_cpu(),
+               **{f"cpu_{name}_s": thread_cpu(tid) for name, tid in threads.items()}}  # fmt: skip
         samples.append(row)
         print(f"{row['t_s']:7.0f} {phase:<20} {row['rss_mib']:8.1f} {g:8.0f} {row['iterations']:10d} "
               f"{row['mesh_frames']:11d} {row['control_hz']:7.1f} {row['realtime_factor']:7.2f} "
@@ -200,11 +206,13 @@ def main() -> None:
         per_s["autonomy_iterations"] = (b["iterations"] - a["iterations"]) / max(busy, 1e-9)
         busy_frac = busy / max(b["t_s"] - a["t_s"], 1e-9)
         ran = (ph[-1]["t_s"] - ph[0]["t_s"]) / 60.0  # minutes (less than asked if interrupted)
+        span = max(b["t_s"] - a["t_s"], 1e-9)
+        cpu = " / ".join(f"{100 * (b[f'cpu_{k}_s'] - a[f'cpu_{k}_s']) / span:.0f}" for k in (*threads, "process"))
         rows.append((phase, ran, per_s["mesh_frames"], per_s["autonomy_mesh"], busy_frac, per_s["frames"],
                      per_s["iterations"], per_s["autonomy_iterations"],
                      float(np.median([r["control_hz"] for r in steady])),
                      float(np.median([r["realtime_factor"] for r in steady])),
-                     float(np.median([r["ms_per_iteration"] for r in steady]))))  # fmt: skip
+                     float(np.median([r["ms_per_iteration"] for r in steady])), cpu))  # fmt: skip
     after = [r for r in samples if r["t_s"] >= 60.0] or samples[-1:]
 
     def growth(key: str) -> str:
@@ -222,13 +230,13 @@ def main() -> None:
     print(
         "| pacing | minutes | mesh updates/s at the client | the same while autonomy runs | time in autonomy | "
         "ws frames/s | controller iterations/s | the same while autonomy runs | control Hz (status) | x real time | "
-        "ms/iteration |"
+        "ms/iteration | CPU % of a core: loop / render / client / process |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r[0]} | {r[1]:.2f} | {r[2]:.1f} | {r[3]:.1f} | {100 * r[4]:.0f} % | {r[5]:.1f} | {r[6]:.1f} | "
-            f"{r[7]:.1f} | {r[8]:.1f} | {r[9]:.2f} | {r[10]:.1f} |"
+            f"{r[7]:.1f} | {r[8]:.1f} | {r[9]:.2f} | {r[10]:.1f} | {r[11]} |"
         )
     print(f"resident memory: {growth('rss_mib')}")
     print(f"GPU memory ({samples[-1]['gpu_source']}): {growth('gpu_mib')}")

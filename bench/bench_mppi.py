@@ -108,8 +108,8 @@ def accuracy_settings(predictor: tuple[int, int] | None = None, peaks_apart: boo
     from sim.peaks import WorldPeaks
 
     settings["peaks_screened"] = WorldPeaks.SCREEN is not False  # (None: on CUDA)
-    if WorldPeaks.SCREEN is False:
-        settings["source"] += ", every monitored tet's strain in float64 (--peaks-unscreened)"
+    if WorldPeaks.SCREEN is not False:
+        settings["source"] += ", the strain peaks screened in float32 (--peaks-screened)"
     return settings
 
 
@@ -511,10 +511,17 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="with --peaks-apart: their lanes per world (default sim.peaks.default_block_dim)",
     )
-    p.add_argument(
+    screen = p.add_mutually_exclusive_group()
+    screen.add_argument(
         "--peaks-unscreened",
         action="store_true",
-        help="the strain peaks' float64 value for every monitored tet (sim.peaks.WorldPeaks.SCREEN off; session 9)",
+        help="the strain peaks' float64 value for every monitored tet (sim.peaks.WorldPeaks.SCREEN off: the default)",
+    )
+    screen.add_argument(
+        "--peaks-screened",
+        action="store_true",
+        help="the float64 strain only near each world's largest float32 estimate (WorldPeaks.SCREEN on; sessions 10-12"
+        " default on CUDA)",
     )
     p.add_argument("--out", type=Path, default=None)
     p.add_argument(
@@ -545,10 +552,10 @@ def main(argv: list[str] | None = None) -> int:
             assert len(predictor) == 2 and min(predictor) >= 1
         except (ValueError, AssertionError):
             p.error(f"--predictor must be SUBSTEPSxITERATIONS, e.g. 1x2, got {a.predictor!r}")
-    if a.peaks_unscreened:
+    if a.peaks_unscreened or a.peaks_screened:
         from sim.peaks import WorldPeaks
 
-        WorldPeaks.SCREEN = False
+        WorldPeaks.SCREEN = bool(a.peaks_screened)
     if a.peaks_block_dim is not None and not 1 <= a.peaks_block_dim <= 1024:
         p.error(f"--peaks-block-dim must lie in [1, 1024], got {a.peaks_block_dim}")
     if a.peaks_block_dim is not None and not a.peaks_apart:

@@ -5,7 +5,7 @@
 #   call 2 (at once, while the machine is warm): carry [], timeout_s 600,
 #           command `bash bench/gpu_session10.sh collect`
 # bench, in this order: (0) the CUDA tests of the screened peaks and the epilogue; (1) coarse liver at M = 300, lanes
-#   per world 96..192 against the default (issue 15's 1.5 ms), (1b) the same unscreened, and liver-fine; (3) grasp
+#   per world 96..192 against the default (issue 15's 1.5 ms), (1b) the same with the screened peaks (off by default since session 13), and liver-fine; (3) grasp
 #   selection on liver-fine with its phases (issue 14's 2 s), and at a quarter of the budget; (2) the fused step's
 #   breakdown (bench/fused_breakdown.py: per-phase latency measured); then (4) starts the web app on CUDA in a process
 #   session of its own (setsid: it outlives the call) for 10 minutes of real-time autonomy and 2 x 1 minute as fast as
@@ -58,11 +58,11 @@ if [[ $MODE == bench ]]; then
   [[ $DEV != cpu ]] && SCH+=(fused_shared_fast) || SCH=(serial)
   timeout --kill-after=10 150 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto --schedules "${SCH[@]}" \
     --modes mppi $([[ ${BRIEF:-0} == 1 ]] || echo sim) --rollouts "$M" --out "$OUT/coarse.json" 2>&1 | grep -v Warning | tee "$OUT/coarse.txt" | grep '^| liver'
-  echo "=== 1b. the same with every monitored tet's strain in float64 (session 9's peaks) ($(el)s)"
+  echo "=== 1b. the same with the strain peaks screened in float32 (sessions 10-12's CUDA default) ($(el)s)"
   [[ $DEV != cpu ]] && SCH2=(fused_shared_fast:128 fused_shared_fast) || SCH2=(serial)
   timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver/auto \
-    $([[ ${MINI:-0} == 1 ]] || echo liver-fine/auto) --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --peaks-unscreened --out "$OUT/unscreened.json" 2>&1 \
-    | grep -v Warning | tee "$OUT/unscreened.txt" | grep '^| liver'
+    $([[ ${MINI:-0} == 1 ]] || echo liver-fine/auto) --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --peaks-screened --out "$OUT/screened.json" 2>&1 \
+    | grep -v Warning | tee "$OUT/screened.txt" | grep '^| liver'
   [[ ${MINI:-0} == 1 ]] || timeout --kill-after=10 60 python3 -m bench.bench_mppi --device "$DEV" --scenes liver-fine/auto \
     --schedules "${SCH2[@]}" --modes mppi --rollouts "$M" --out "$OUT/fine.json" 2>&1 \
     | grep -v Warning | tee "$OUT/fine.txt" | grep '^| liver'

@@ -84,16 +84,20 @@ class _GraphStep:
     schedule launches one kernel per colour and sweep (about 5800 per step at the plant's 10 x 10 on the fine liver),
     and Python's launch overhead, not the GPU, bounded the selection (10-12 s on an H100 for 97 or 321 grasp sets
     alike). The state and control arrays stay the same, so the graph's pointers stay valid; a failed capture falls
-    back to plain launches."""
+    back to plain launches. Only the first step of a device runs uncaptured: a later batch (the refined one, with the
+    same kernels at the plant's settings: one uncaptured step there was about 5900 launches from Python) captures on
+    its first call."""
 
     graphs = True  # off: plain launches on CUDA too (the test that compares the two)
+    _warm_devices: set[str] = set()  # devices where a step ran uncaptured: its kernel modules are loaded
 
     def __init__(self, solver: XPBDSolver, state: State, control: Control, dt: float) -> None:
         self._solver, self._args = solver, (state, state, control, dt)
         self._device = state.positions.device
         self._capture = self.graphs and self._device.is_cuda
         self._graph = None
-        self._warm = False  # the first call runs uncaptured: it loads the kernel modules
+        # the first call on a device runs uncaptured: it loads the kernel modules
+        self._warm = str(self._device) in self._warm_devices
 
     def __call__(self) -> None:
         if self._graph is not None:
@@ -111,3 +115,4 @@ class _GraphStep:
                 return
         self._solver.step(*self._args)
         self._warm = True
+        self._warm_devices.add(str(self._device))

@@ -14,7 +14,8 @@ world. Here block ``w`` owns world ``w`` (``wp.launch_tiled``, ``w, lane = wp.ti
 
 1. the lanes split the monitored tets (a compact list: unmonitored tets cost nothing, and the lanes of
    a warp read consecutive entries) and keep a running max of ``elements.max_log_stretch`` (closed form,
-   no SVD, float64), reduced with ``wp.tile_max``. Screened (``WorldPeaks(screen=True)``, the CUDA default): a
+   no SVD, float64), reduced with ``wp.tile_max``. Screened (``WorldPeaks(screen=True)``; off by default, slower on an
+   H200 at M = 300: ``WorldPeaks.SCREEN``): a
    first pass takes the block's max of the float32 estimate ``elements.max_stretch_squared_estimate``, and only
    the tets whose estimate comes within ``SCREEN_MARGIN`` of it get the float64 value. The tet of the largest
    exact value always does (the estimate's error is far below the margin), so the peak is the unscreened one
@@ -241,9 +242,11 @@ class WorldPeaks:
             same peak, fewer float64 evaluations; module docstring); None: ``WorldPeaks.SCREEN`` (None: on CUDA).
     """
 
-    # the default of ``screen``; None: on CUDA only (on the 2-core x86 CPU float64 is as cheap as float32, and the
-    # second pass made the liver's peaks 17-35 % slower). A benchmark's switch: bench_mppi --peaks-unscreened
-    SCREEN: bool | None = None
+    # the default of ``screen``; None: on CUDA only. Off: on the 2-core x86 CPU float64 is as cheap as float32 (the
+    # second pass made the liver's peaks 17-35 % slower), and on an H200 (session 13, bench/results/h200_session13.md)
+    # the screened MPPI iteration at M = 300 took 4.36-4.43 ms on liver-fine against 3.89-3.94 unscreened, 1.63-1.68
+    # on the coarse liver against 1.59-1.64. A benchmark's switch: bench_mppi --peaks-screened
+    SCREEN: bool | None = False
 
     def __init__(self, model, block_dim: int | None = None, screen: bool | None = None) -> None:
         self.model = model

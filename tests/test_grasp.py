@@ -157,7 +157,8 @@ def test_the_monitored_tets_of_a_copy_are_the_scenes(sideways):
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
 def test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches(monkeypatch):
     """On CUDA the servo's step is captured once and replayed (control.grasp_batch._GraphStep); the scores must be
-    those of plain launches (the parallel schedule is deterministic), and the graph must have been used."""
+    those of plain launches (the parallel schedule is deterministic), and the graph must have been used; a later
+    batch, captured on its first call, scores the same."""
     import control.grasp as grasp
     import control.grasp_batch as batch
 
@@ -168,13 +169,16 @@ def test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches(monkeypat
     captured = []
     launch = wp.capture_launch
     monkeypatch.setattr(batch.wp, "capture_launch", lambda g: (captured.append(g), launch(g))[1])
-    with_graph = sel.score(sets)
+    with_graph = sel.score(sets)  # the device's first step runs uncaptured (it loads the modules), then the graph
     assert captured, "the servo never replayed a graph"
+    assert any(d.startswith("cuda") for d in batch._GraphStep._warm_devices)
+    again = sel.score(sets)  # a later batch captures on its first call
     monkeypatch.setattr(batch._GraphStep, "graphs", False)
     plain = sel.score(sets)
-    for a, b in zip(with_graph, plain, strict=True):
-        np.testing.assert_allclose(a.final_error, b.final_error, atol=1e-6)
-        assert a.peak_strain == pytest.approx(b.peak_strain, abs=1e-6)
+    for scores in (with_graph, again):
+        for a, b in zip(scores, plain, strict=True):
+            np.testing.assert_allclose(a.final_error, b.final_error, atol=1e-6)
+            assert a.peak_strain == pytest.approx(b.peak_strain, abs=1e-6)
 
 
 @pytest.mark.parametrize("scenario", ["sideways", "triangulation"])
