@@ -398,9 +398,10 @@ class Identifier:
         thetas = np.asarray(thetas, float).reshape(R, -1)
         cmd = np.asarray(command, np.float32).reshape(G, 3)
         # E alone: tet_scale(theta) is the nominal field times exp(theta), i.e. E0 exp(theta)
+        youngs = self.E0 * np.exp(thetas[:, 0])
         fields = None if self.replicas is None else np.stack([self.tet_scale(t)[self._order] for t in thetas])
-        replayed = in_parallel(self._replays, lambda r: r(self._prev, cmd, self.E0 * np.exp(thetas[:, 0]), fields,
-                                                          self.dt), ("identify", "replay"))  # fmt: skip
+        replay = lambda r: r(self._prev, cmd, youngs, fields, self.dt)
+        replayed = in_parallel(self._replays, replay, ("identify", "replay"))
         x = np.concatenate([y for y, _ in replayed])
         f = np.concatenate([f for _, f in replayed])
         return x[:, self.observed_nodes].astype(np.float64), f.astype(np.float64)

@@ -14,9 +14,9 @@ world. Here block ``w`` owns world ``w`` (``wp.launch_tiled``, ``w, lane = wp.ti
 
 1. the lanes split the monitored tets (a compact list: unmonitored tets cost nothing, and the lanes of
    a warp read consecutive entries) and keep a running max of ``elements.max_log_stretch`` (closed form,
-   no SVD, float64), reduced with ``wp.tile_max``. Screened (``WorldPeaks(screen=True)``; off by default, slower on an
-   H200 at M = 300: ``WorldPeaks.SCREEN``): a
-   first pass takes the block's max of the float32 estimate ``elements.max_stretch_squared_estimate``, and only
+   no SVD, float64), reduced with ``wp.tile_max``. Screened (``WorldPeaks(screen=True)``; off by default, being
+   slower on an H200 at M = 300: ``WorldPeaks.SCREEN``): a first pass takes the block's max of the float32
+   estimate ``elements.max_stretch_squared_estimate``, and only
    the tets whose estimate comes within ``SCREEN_MARGIN`` of it get the float64 value. The tet of the largest
    exact value always does (the estimate's error is far below the margin), so the peak is the unscreened one
    (tests/test_peaks.py checks it) at a few float64 evaluations per world instead of one per monitored tet;
