@@ -246,12 +246,21 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
                 (t_second - med) if use_graph else float("nan"), times), mppi  # fmt: skip
 
 
+def predictor_model(scene, device: str):
+    """The GPU predictor's model of ``scene`` as ``MPPI`` builds it: with ``rest_at_plant`` (``MPPIConfig.gpu()``'s
+    default) the rest shape is the plant's state, which carries gravity, so the predictor has none (until session 13
+    the ``sim`` rows and ``fused_breakdown`` stepped the scene with gravity, a longer rollout than MPPI's own)."""
+    from control.mppi import MPPIConfig
+
+    return scene.build(device=device, gravity=not MPPIConfig.gpu().rest_at_plant)
+
+
 def bench_sim_case(scene_name: str, M: int, device: str, schedule: str, reps: int, settings: dict) -> Row:
     """The predictor alone: reset + horizon solver steps + safety peaks, a CUDA graph on CUDA."""
     from sim.solver import XPBDSolver, reset_worlds
     from sim.types import make_control, make_state
 
-    model = bench_scene(scene_name, M).build(device=device)  # the predictor's model
+    model = predictor_model(bench_scene(scene_name, M), device)
     solver = XPBDSolver(model, substeps=settings["substeps"], iterations=settings["iterations"])
     configure(solver, schedule)
     plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)

@@ -10,7 +10,7 @@ as T = H (a + b substeps + c substeps iterations). c is one sweep's cost, so the
 phase is measured as c / (colours + contact) rather than derived from a total: a phase's projection plus its
 barrier. a holds the step's fixed cost (the shared memory's load and store, its closing barrier, the launch's
 share), b a substep's (predict and grasp placement, the velocities, the lambda reset and its barrier). Then the
-rollout at the GPU predictor's 1 x 2 with the safety peaks (``PEAKS``: in the step's epilogue, screened or not,
+rollout at the GPU predictor's 1 x 2 with the safety peaks (``PEAKS``: in the step's epilogue, unscreened or screened,
 and in a launch of their own): their cost per step is the difference. Prints a Markdown
 table; ``--out`` writes the rows as JSON.
 """
@@ -42,8 +42,9 @@ def fit(times: dict[tuple[int, int], float], horizon: int) -> tuple[float, float
 def rollout_time(model, M: int, schedule: str, reps: int, horizon: int, substeps: int, iterations: int,
                  peaks: str = "none") -> float:  # fmt: skip
     """Median s of one replay of the predictor's rollout of ``model`` (M worlds: reset + ``horizon`` steps, one CUDA
-    graph on CUDA); ``peaks``: none | in_step (the fused step's epilogue, screened) | in_step_unscreened (every
-    monitored tet's strain in float64, session 9's) | apart (a launch of their own per step)."""
+    graph on CUDA); ``peaks``: none | in_step (the fused step's epilogue, every monitored tet's strain in float64:
+    the default) | in_step_screened (float64 only near the float32 maximum, sessions 10-12's CUDA default) | apart
+    (a launch of their own per step)."""
     import warp as wp
 
     from bench.bench_mppi import configure
@@ -56,7 +57,7 @@ def rollout_time(model, M: int, schedule: str, reps: int, horizon: int, substeps
     solver = XPBDSolver(model, substeps=substeps, iterations=iterations)
     configure(solver, schedule)
     plant, state, ctl = make_state(model, 1), make_state(model, M), make_control(model, M)
-    lists = WorldPeaks(model, screen=peaks != "in_step_unscreened")
+    lists = WorldPeaks(model, screen=peaks == "in_step_screened")
     s, f = wp.zeros(M, dtype=float, device=device), wp.zeros(M, dtype=float, device=device)
     in_step = (lists, s, f) if peaks.startswith("in_step") else None
 
@@ -70,13 +71,13 @@ def rollout_time(model, M: int, schedule: str, reps: int, horizon: int, substeps
     return _timed_graph(device, rollout, reps)
 
 
-PEAKS = ("in_step", "in_step_unscreened", "apart")  # timed at MPPIConfig.gpu()'s 1 x 2 against no peaks
+PEAKS = ("in_step", "in_step_screened", "apart")  # timed at MPPIConfig.gpu()'s 1 x 2 against no peaks
 
 
 def breakdown(label: str, M: int, device: str, schedule: str, reps: int, horizon: int) -> dict:
-    from bench.bench_mppi import bench_scene
+    from bench.bench_mppi import bench_scene, predictor_model
 
-    model = bench_scene(label, M).build(device=device)  # once: every setting's solver shares it
+    model = predictor_model(bench_scene(label, M), device)  # once: every setting's solver shares it
     colours = len(model.tet_colour_offsets) - 1
     contact = int(np.isfinite(model.support_height))
     largest = int((np.diff(model.tet_colour_offsets) + np.diff(model.attach_colour_offsets)).max(initial=1))
