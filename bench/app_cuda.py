@@ -78,24 +78,39 @@ def _free_port() -> int:
 class Driver(threading.Thread):
     """Plays the user: a finished run gets the other goal and Start autonomy again. Counts the seconds the session
     spends in autonomy (``autonomy_s``, polled every ``POLL_S``): the gaps between runs push no mesh (the tissue is
-    at rest), so the mesh rate while autonomy runs is counted over these seconds alone."""
+    at rest), so the mesh rate while autonomy runs is counted over these seconds alone. ``stepping_s`` counts the
+    part of them in which the controller's iterations advance (one within ``STEPPING_S`` or 1.5 iterations as the
+    status line times them, whichever is longer): a run's start (the
+    controller's hand-over and reach check) moves no tissue either, and short runs as fast as possible make it a
+    large share."""
 
     POLL_S = 0.02
+    STEPPING_S = 0.15  # s: longer than one iteration in real-time pacing (0.1 s)
 
     def __init__(self, session, goals: list[np.ndarray]) -> None:
         super().__init__(daemon=True)
         self.s, self.goals = session, goals
         self.runs = 0
         self.autonomy_s = 0.0
+        self.stepping_s = 0.0
+        self.stepping = False
         self.stop = threading.Event()
 
     def run(self) -> None:
         started = True
         last = time.perf_counter()
+        steps, advanced = self.s.autonomy_steps, -np.inf
         while not self.stop.is_set():
             now = time.perf_counter()
+            if self.s.autonomy_steps != steps:
+                steps, advanced = self.s.autonomy_steps, now
             if self.s.mode == "autonomy":
                 self.autonomy_s += now - last
+                if self.stepping:
+                    self.stepping_s += now - last
+            snap = self.s.snapshot
+            within = max(self.STEPPING_S, 1.5e-3 * (snap.ms_per_iteration if snap is not None else 0.0))
+            self.stepping = self.s.mode == "autonomy" and now - advanced < within
             last = now
             if self.s.mode != "autonomy":
                 if started:  # the last run ended: the other goal
@@ -138,10 +153,11 @@ def main() -> None:
     stop_render = threading.Event()
     render = threading.Thread(target=app.run, kwargs={"stop": stop_render}, daemon=True)
     render.start()
-    counter = MeshCounter(app.server.get_port(), gate=lambda: s.mode == "autonomy")
+    driver = Driver(s, [goal, start])
+    counter = MeshCounter(app.server.get_port(), gate=lambda: s.mode == "autonomy",
+                          gates={"stepping": lambda: driver.stepping})  # fmt: skip
     counter.start()
     counter.connected.wait(60)
-    driver = Driver(s, [goal, start])
     driver.start()
     setup_s = time.perf_counter() - t_start
 
@@ -164,6 +180,7 @@ def main() -> None:
                "gpu_source": source, "iterations": s.autonomy_steps, "mesh_frames": counter.mesh_frames,
                "frames": counter.frames,
                "autonomy_mesh_frames": counter.gated_mesh_frames, "autonomy_s": driver.autonomy_s,
+               "stepping_mesh_frames": counter.gated["stepping"], "stepping_s": driver.stepping_s,
                "switch_ms": 1e3 * sys.getswitchinterval(), "control_hz": snap.control_hz,
                "realtime_factor": snap.realtime_factor,
                "ms_per_iteration": snap.ms_per_iteration, "runs": driver.runs, "cpu_process_s": process_cpu(),
@@ -204,6 +221,8 @@ def main() -> None:
         busy = b["autonomy_s"] - a["autonomy_s"]
         per_s["autonomy_mesh"] = (b["autonomy_mesh_frames"] - a["autonomy_mesh_frames"]) / max(busy, 1e-9)
         per_s["autonomy_iterations"] = (b["iterations"] - a["iterations"]) / max(busy, 1e-9)
+        stepping = b["stepping_s"] - a["stepping_s"]
+        per_s["stepping_mesh"] = (b["stepping_mesh_frames"] - a["stepping_mesh_frames"]) / max(stepping, 1e-9)
         busy_frac = busy / max(b["t_s"] - a["t_s"], 1e-9)
         ran = (ph[-1]["t_s"] - ph[0]["t_s"]) / 60.0  # minutes (less than asked if interrupted)
         span = max(b["t_s"] - a["t_s"], 1e-9)
@@ -212,7 +231,8 @@ def main() -> None:
                      per_s["iterations"], per_s["autonomy_iterations"],
                      float(np.median([r["control_hz"] for r in steady])),
                      float(np.median([r["realtime_factor"] for r in steady])),
-                     float(np.median([r["ms_per_iteration"] for r in steady])), cpu))  # fmt: skip
+                     float(np.median([r["ms_per_iteration"] for r in steady])), cpu, per_s["stepping_mesh"],
+                     stepping / span))  # fmt: skip
     after = [r for r in samples if r["t_s"] >= 60.0] or samples[-1:]
 
     def growth(key: str) -> str:
@@ -230,13 +250,14 @@ def main() -> None:
     print(
         "| pacing | minutes | mesh updates/s at the client | the same while autonomy runs | time in autonomy | "
         "ws frames/s | controller iterations/s | the same while autonomy runs | control Hz (status) | x real time | "
-        "ms/iteration | CPU % of a core: loop / render / client / process |"
+        "ms/iteration | CPU % of a core: loop / render / client / process | mesh updates/s while the controller "
+        "steps | time stepping |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r[0]} | {r[1]:.2f} | {r[2]:.1f} | {r[3]:.1f} | {100 * r[4]:.0f} % | {r[5]:.1f} | {r[6]:.1f} | "
-            f"{r[7]:.1f} | {r[8]:.1f} | {r[9]:.2f} | {r[10]:.1f} | {r[11]} |"
+            f"{r[7]:.1f} | {r[8]:.1f} | {r[9]:.2f} | {r[10]:.1f} | {r[11]} | {r[12]:.1f} | {100 * r[13]:.0f} % |"
         )
     print(f"resident memory: {growth('rss_mib')}")
     print(f"GPU memory ({samples[-1]['gpu_source']}): {growth('gpu_mib')}")

@@ -62,14 +62,16 @@ class MeshCounter(threading.Thread):
     every frame and, with ``count_mesh``, the frames carrying a tissue vertex update (decoding each frame costs the
     client CPU: off where a benchmark measures the machine's CPU)."""
 
-    def __init__(self, port: int, count_mesh: bool = True, gate=None) -> None:
+    def __init__(self, port: int, count_mesh: bool = True, gate=None, gates: dict | None = None) -> None:
         super().__init__(daemon=True)
         self.port = port
         self.count_mesh = count_mesh
         self.gate = gate  # () -> bool: mesh frames received while it holds are counted again in gated_mesh_frames
+        self.gates = gates or {}  # name -> () -> bool: the same per name, in gated[name]
         self.frames = 0
         self.mesh_frames = 0
         self.gated_mesh_frames = 0
+        self.gated = dict.fromkeys(self.gates, 0)
         self.stop = threading.Event()
         self.connected = threading.Event()
         self.error: str | None = None
@@ -92,6 +94,8 @@ class MeshCounter(threading.Thread):
                         self.mesh_frames += 1
                         if self.gate is not None and self.gate():
                             self.gated_mesh_frames += 1
+                        for name, holds in self.gates.items():
+                            self.gated[name] += bool(holds())
 
         try:
             asyncio.run(main())
