@@ -80,9 +80,8 @@ class Driver(threading.Thread):
     spends in autonomy (``autonomy_s``, polled every ``POLL_S``): the gaps between runs push no mesh (the tissue is
     at rest), so the mesh rate while autonomy runs is counted over these seconds alone. ``stepping_s`` counts the
     part of them in which the controller's iterations advance (one within ``STEPPING_S`` or 1.5 iterations as the
-    status line times them, whichever is longer): a run's start (the
-    controller's hand-over and reach check) moves no tissue either, and short runs as fast as possible make it a
-    large share."""
+    status line times them, whichever is longer): a run's start (the controller's hand-over and reach check) moves
+    no tissue either, and short runs as fast as possible make it a large share."""
 
     POLL_S = 0.02
     STEPPING_S = 0.15  # s: longer than one iteration in real-time pacing (0.1 s)
