@@ -6,7 +6,8 @@
 #           command `bash bench/gpu_session10.sh collect`
 # bench, in this order: (0) the CUDA tests of the screened peaks and the epilogue; (1) coarse liver at M = 300, lanes
 #   per world 96..192 against the default (issue 15's 1.5 ms), (1b) the same with the screened peaks (off by default since session 13), and liver-fine; (3) grasp
-#   selection on liver-fine with its phases (issue 14's 2 s), and at a quarter of the budget; (2) the fused step's
+#   selection on liver-fine with its phases (issue 14's 2 s), and at a quarter of the budget; (3b, not MINI) the
+#   identification's replay (bench_identify: a region's copies in one world are one thread block); (2) the fused step's
 #   breakdown (bench/fused_breakdown.py: per-phase latency measured); then (4) starts the web app on CUDA in a process
 #   session of its own (setsid: it outlives the call) for 10 minutes of real-time autonomy and 2 x 1 minute as fast as
 #   possible (at the app's GIL switch interval, then at 1 ms), and follows its log until the call's END_S.
@@ -76,6 +77,10 @@ if [[ $MODE == bench ]]; then
   fi
   if [[ ${MINI:-0} == 1 && ${APP_MIN:-10} == 0 ]]; then echo "=== done, MINI ($(el)s)"; exit 0; fi
   if [[ ${MINI:-0} != 1 ]]; then
+    echo "=== 3b. identification's replay: E in worlds, E with a region in copies of one world ($(el)s)"
+    [[ $DEV != cpu ]] && IDS=(liver liver-fine) || IDS=(patch)
+    timeout --signal=INT --kill-after=10 90 python3 -m bench.bench_identify --device "$DEV" --scenes "${IDS[@]}" \
+      --threads 1 --repeats 3 2>&1 | grep -v Warning | tee "$OUT/identify.txt" | tail -n 12
     echo "=== 2. the fused step's breakdown ($(el)s)"
     timeout --kill-after=10 150 python3 -m bench.fused_breakdown --device "$DEV" "${BD[@]}" --out "$OUT/breakdown.json" \
       2>&1 | grep -v Warning | tee "$OUT/breakdown.txt" | grep '^|'
