@@ -194,6 +194,7 @@ class GraspSelector:
         self.last_timing: dict[str, float] = {}
         self._phases: dict[str, float] = {}
         self._far_from_clamps: np.ndarray | None = None  # per mesh tet: monitored as far as the clamps go
+        self._near_node: dict[int, np.ndarray] = {}  # grasped node -> the mesh tets within the exclusion radius
 
     # ------------------------------------------------------------------ one batch
     def score(self, sets: np.ndarray, solver: tuple[int, int] | None = None) -> list[GraspScore]:
@@ -360,7 +361,6 @@ class GraspSelector:
                 d = np.linalg.norm(self._centres[:, None] - fixed[None, i : i + 64], axis=2).min(axis=1)
                 fixed_distance = np.minimum(fixed_distance, d)
             self._far_from_clamps = self._tissue & (fixed_distance >= sc.strain_exclusion_radius)
-            self._near_node: dict[int, np.ndarray] = {}  # node -> the tets within the radius of it
         far = self._far_from_clamps.copy()
         for node in np.unique(grasped).tolist():
             if node not in self._near_node:

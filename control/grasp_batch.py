@@ -96,14 +96,12 @@ class _GraphStep:
         self._device = state.positions.device
         self._capture = self.graphs and self._device.is_cuda
         self._graph = None
-        # the first call on a device runs uncaptured: it loads the kernel modules
-        self._warm = str(self._device) in self._warm_devices
 
     def __call__(self) -> None:
         if self._graph is not None:
             wp.capture_launch(self._graph)
             return
-        if self._capture and self._warm:
+        if self._capture and str(self._device) in self._warm_devices:  # (the first step loads the modules)
             try:
                 with wp.ScopedCapture(device=self._device) as capture:
                     self._solver.step(*self._args)
@@ -114,5 +112,4 @@ class _GraphStep:
                 wp.capture_launch(self._graph)
                 return
         self._solver.step(*self._args)
-        self._warm = True
         self._warm_devices.add(str(self._device))

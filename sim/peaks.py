@@ -318,7 +318,7 @@ class WorldPeaks:
                 wp.launch(world_peaks_serial, dim=w1 - w0, device=dev,
                           inputs=[self.inputs(peak_strain[w0:w1], peak_force[w0:w1], *part), x[w0:w1]])  # fmt: skip
 
-            if W > 1 and cut is not None:
+            if cut is not None:  # (over_worlds launches a single world in one piece)
                 over_worlds(W, launch, ("world_peaks_serial", str(dev)))
             else:
                 launch(0, W)

@@ -249,7 +249,7 @@ class XPBDSolver:
                 part = {k: (a[w0:w1] if k in per_world and a.size else a) for k, a in args.items()}
                 wp.launch(serial, dim=w1 - w0, inputs=kernel_inputs(serial, **part), device=m.device)
 
-            if W > 1 and cut is not None and wp.get_device(m.device).is_cpu:  # (CUDA launches are asynchronous)
+            if cut is not None and wp.get_device(m.device).is_cpu:  # (CUDA launches are asynchronous)
                 over_worlds(W, launch, ("step_worlds_serial", str(m.device)))
             else:
                 launch(0, W)
