@@ -13,6 +13,8 @@ from enum import IntEnum
 
 import warp as wp
 
+from sim.points import embedded_point
+
 
 class Stat(IntEnum):
     """Entries of the MPPI iteration's stats vector (``MPPI._stats``: (len(Stat),) float on the device)."""
@@ -120,49 +122,99 @@ def sample_controls(
 
 
 @wp.func
-def embedded_point(
-    tets: wp.array2d(dtype=int),
-    point_tet: wp.array(dtype=int),
-    point_weights: wp.array(dtype=wp.vec4),
-    x: wp.array2d(dtype=wp.vec3),
-    w: int,
-    p: int,
-) -> wp.vec3:
-    """y_p = sum_k beta_k x[w, tet_k] (barycentric), m."""
-    t = point_tet[p]
-    b = point_weights[p]
-    return x[w, tets[t, 0]] * b[0] + x[w, tets[t, 1]] * b[1] + x[w, tets[t, 2]] * b[2] + x[w, tets[t, 3]] * b[3]
+def safety_penalty(
+    s: float, f: float, strain_soft: float, strain_limit: float, strain_weight: float, force_soft: float,
+    force_limit: float, force_weight: float, hard_penalty: float,
+) -> float:  # fmt: skip
+    """Safety g(x) <= 0 (eq. 1f) as a penalty on one step's worst tet strain ``s`` and gripper force ``f`` (N):
+    w_s (max(0, s - s_soft) / s_lim)^2 + w_f (max(0, f - f_soft) / f_lim)^2, plus ``hard_penalty`` (and the same
+    quadratic growth) when s > s_lim or f > f_lim."""
+    c = wp.float32(0.0)
+    if s > strain_soft:
+        r = (s - strain_soft) / strain_limit
+        c += strain_weight * r * r
+    if s > strain_limit:
+        c += hard_penalty * (1.0 + (s - strain_limit) / strain_limit)
+    if force_weight > 0.0:
+        if f > force_soft:
+            r = (f - force_soft) / force_limit
+            c += force_weight * r * r
+        if f > force_limit:
+            c += hard_penalty * (1.0 + (f - force_limit) / force_limit)
+    return c
 
 
 @wp.kernel
-def tracking_cost(
-    # Model:
-    tets: wp.array2d(dtype=int),
-    point_tet: wp.array(dtype=int),
-    point_weights: wp.array(dtype=wp.vec4),
+def horizon_cost(
     # In:
-    weight: float,
+    tracking_weight: float,
+    terminal_weight: float,
     hold_world: int,
+    safety: int,
+    strain_soft: float,
+    strain_limit: float,
+    strain_weight: float,
+    force_soft: float,
+    force_limit: float,
+    force_weight: float,
+    hard_penalty: float,
+    record: int,
     # Data in:
     goals: wp.array(dtype=wp.vec3),
-    x: wp.array2d(dtype=wp.vec3),
     y_plant: wp.array(dtype=wp.vec3),
+    y: wp.array3d(dtype=wp.vec3),
+    step_strain: wp.array2d(dtype=float),
+    step_force: wp.array2d(dtype=float),
+    strain_bias: wp.array(dtype=float),
+    plant_strain: wp.array(dtype=float),
     # Data out:
+    peak_strain: wp.array(dtype=float),
+    peak_force: wp.array(dtype=float),
     cost: wp.array(dtype=float),
+    recorded_strain: wp.array(dtype=float),
 ):
-    """J[m] += weight * |y_p - y*_p|^2 with y_p = sum_k beta_k x[tet_k] the embedded target point (eq. 1a).
+    """Rollout m's state costs over the horizon, from what its steps recorded: the target points ``y`` (H, M, P)
+    m and, with ``safety``, the worst strain and gripper force (H, M) of every step.
 
-    Drift correction (``hold_world`` >= 0): y_p <- y_plant,p + (y_p[m] - y_p[hold]), i.e. the predictor
-    supplies only the effect of the controls relative to holding still, and the plant's measured target
-    positions the baseline. This removes the predictor's free drift (gravity sag of a mismatched,
-    truncated-solve model, relaxation towards its own equilibrium) from every rollout alike.
+    Tracking (eq. 1a): J[m] += w_t |y_p - y*_p|^2 per step (+ ``terminal_weight`` at the last). Drift correction
+    (``hold_world`` >= 0): y_p <- y_plant,p + (y_p[m] - y_p[hold]), i.e. the predictor supplies only the effect of
+    the controls relative to holding still, and the plant's measured target positions the baseline. This removes
+    the predictor's free drift (gravity sag of a mismatched, truncated-solve model, relaxation towards its own
+    equilibrium) from every rollout alike.
+
+    Safety (``safety_penalty``) per step on s = the predicted strain minus ``strain_bias[0]`` (the predictor's
+    measured over-estimate, 0 when not corrected); with drift correction s <- s_plant + max(0, s[m] - s[hold]),
+    the strain the controls add to the plant's, relative to holding still, and the force f likewise.
+    ``peak_*`` track the horizon maxima. With ``record``, world 0's uncorrected first-step s is written to
+    ``recorded_strain[0]``.
     """
-    m, p = wp.tid()
-    y = embedded_point(tets, point_tet, point_weights, x, m, p)
-    if hold_world >= 0:
-        y = y_plant[p] + (y - embedded_point(tets, point_tet, point_weights, x, hold_world, p))
-    d = y - goals[p]
-    wp.atomic_add(cost, m, weight * wp.dot(d, d))
+    m = wp.tid()
+    H = y.shape[0]
+    c = wp.float32(0.0)
+    for t in range(H):
+        weight = tracking_weight
+        if t == H - 1:
+            weight += terminal_weight
+        for p in range(y.shape[2]):
+            yp = y[t, m, p]
+            if hold_world >= 0:
+                yp = y_plant[p] + (yp - y[t, hold_world, p])
+            d = yp - goals[p]
+            c += weight * wp.dot(d, d)
+        if safety != 0:
+            s = step_strain[t, m]
+            f = step_force[t, m]
+            if record != 0 and m == 0 and t == 0:
+                recorded_strain[0] = s
+            s = s - strain_bias[0]
+            if hold_world >= 0:
+                s = plant_strain[0] + wp.max(step_strain[t, m] - step_strain[t, hold_world], 0.0)
+                f = plant_strain[1] + wp.max(step_force[t, m] - step_force[t, hold_world], 0.0)
+            peak_strain[m] = wp.max(peak_strain[m], s)
+            peak_force[m] = wp.max(peak_force[m], f)
+            c += safety_penalty(s, f, strain_soft, strain_limit, strain_weight, force_soft, force_limit,
+                                force_weight, hard_penalty)  # fmt: skip
+    cost[m] = cost[m] + c
 
 
 @wp.kernel
@@ -203,65 +255,6 @@ def plant_peak(
         f = wp.max(f, wp.length(force[0, g]))
     out[0] = s
     out[1] = f
-
-
-@wp.kernel
-def safety_cost(
-    # In:
-    strain_soft: float,
-    strain_limit: float,
-    strain_weight: float,
-    force_soft: float,
-    force_limit: float,
-    force_weight: float,
-    hard_penalty: float,
-    record: int,
-    hold_world: int,
-    # Data in:
-    step_strain: wp.array(dtype=float),
-    step_force: wp.array(dtype=float),
-    strain_bias: wp.array(dtype=float),
-    plant_strain: wp.array(dtype=float),
-    # Data out:
-    peak_strain: wp.array(dtype=float),
-    peak_force: wp.array(dtype=float),
-    cost: wp.array(dtype=float),
-    # Data out:
-    recorded_strain: wp.array(dtype=float),
-):
-    """Safety g(x) <= 0 (eq. 1f) as penalties on this step's worst tet strain and gripper force.
-
-    J[m] += w_s (max(0, s - s_soft) / s_lim)^2 + w_f (max(0, f - f_soft) / f_lim)^2, plus ``hard_penalty``
-    (and the same quadratic growth) when s > s_lim or f > f_lim. ``peak_*`` track the horizon maxima.
-    s is the predicted strain minus ``strain_bias[0]`` (the predictor's measured over-estimate, 0 when
-    not corrected). With ``record``, world 0's uncorrected s is written to ``recorded_strain[0]``. With
-    ``hold_world`` >= 0 (drift correction) s <- s_plant + max(0, s[m] - s[hold]): the strain the controls
-    add to the plant's, relative to holding still; the force f likewise.
-    """
-    m = wp.tid()
-    s = step_strain[m]
-    f = step_force[m]
-    if record != 0 and m == 0:
-        recorded_strain[0] = s
-    s = s - strain_bias[0]
-    if hold_world >= 0:
-        s = plant_strain[0] + wp.max(step_strain[m] - step_strain[hold_world], 0.0)
-        f = plant_strain[1] + wp.max(step_force[m] - step_force[hold_world], 0.0)
-    peak_strain[m] = wp.max(peak_strain[m], s)
-    peak_force[m] = wp.max(peak_force[m], f)
-    c = wp.float32(0.0)
-    if s > strain_soft:
-        r = (s - strain_soft) / strain_limit
-        c += strain_weight * r * r
-    if s > strain_limit:
-        c += hard_penalty * (1.0 + (s - strain_limit) / strain_limit)
-    if force_weight > 0.0:
-        if f > force_soft:
-            r = (f - force_soft) / force_limit
-            c += force_weight * r * r
-        if f > force_limit:
-            c += hard_penalty * (1.0 + (f - force_limit) / force_limit)
-    cost[m] = cost[m] + c
 
 
 @wp.kernel

@@ -25,6 +25,7 @@ from control.settings import setting, validate
 from control.task import Task
 from control.weights import launch_importance_weights
 from sim.mesh import COLOURINGS
+from sim.points import EmbeddedPoints
 from sim.scenes import Scene
 from sim.solver import XPBDSolver, reset_worlds, rest_at_state, with_own_rest_shape
 from sim.solver_gpu import choose_colour_cap, colour_plan
@@ -224,8 +225,12 @@ class MPPI:
         self._goals_eff = wp.array(task.goals.astype(np.float32), dtype=wp.vec3, device=dev)
         self._goal_offset = wp.zeros(task.num_points, dtype=wp.vec3, device=dev)
         self._y_plant = wp.zeros(task.num_points, dtype=wp.vec3, device=dev)
-        self._step_strain = wp.zeros(M, dtype=float, device=dev)
-        self._step_force = wp.zeros(M, dtype=float, device=dev)
+        # what every rollout step leaves for the horizon's cost (K.horizon_cost): the target points (H, M, P) and
+        # the worst strain and gripper force (H, M), the fused step writing them at its end
+        self._points = EmbeddedPoints(self.model.tets, self._point_tet, self._point_weights)
+        self._step_points = wp.zeros((H, M, task.num_points), dtype=wp.vec3, device=dev)
+        self._step_strain = wp.zeros((H, M), dtype=float, device=dev)
+        self._step_force = wp.zeros((H, M), dtype=float, device=dev)
         self._plant_strain = wp.zeros(2, dtype=float, device=dev)  # [peak strain, peak gripper force N]
         self._plant_peaks = wp.zeros(2, dtype=float, device=dev)  # the same with the plant's material (filter)
         # [s_prev, f_prev N, L_s 1/m, L_f N/m, c_s, c_f N]
@@ -406,29 +411,24 @@ class MPPI:
                     self._counter, self._nominal, self._last_control, plant_state.gripper_positions],
             outputs=[self._eps, self._targets, self._cost], device=dev,
         )  # fmt: skip
-        # the rollouts' safety peaks after every step, measured on the original rest shape (the fused schedule
-        # computes them in its step's epilogue)
-        peaks = (self._measure_solver.peak_lists(), self._step_strain, self._step_force) if cfg.safety else None
-        in_step = peaks if cfg.peaks_in_step else None
+        # the rollouts' safety peaks after every step, measured on the original rest shape, and the target points
+        # (the fused schedule computes both in its step's epilogue); the costs from them after the horizon
+        lists = self._measure_solver.peak_lists() if cfg.safety else None
         for t in range(H):
-            self.solver.step(self.state, self.state, self._controls[t], cfg.dt, peaks=in_step)
-            weight = w.tracking + (w.terminal if t == H - 1 else 0.0)
-            wp.launch(
-                K.tracking_cost, dim=(M, P),
-                inputs=[self.model.tets, self._point_tet, self._point_weights, float(weight), self._hold,
-                        self._goals_eff, self.state.positions, self._y_plant], outputs=[self._cost], device=dev,
-            )  # fmt: skip
-            if cfg.safety:
-                if in_step is None:
-                    peaks[0].launch(self.state.positions, *peaks[1:])
-                wp.launch(
-                    K.safety_cost, dim=M,
-                    inputs=[self._strain_soft, float(task.strain_limit), float(w.strain), self._force_soft,
-                            self._force_limit, self._force_weight, float(w.hard_penalty),
-                            int(self._correct_strain and t == 0), self._hold, self._step_strain, self._step_force,
-                            self._strain_bias, self._plant_strain],
-                    outputs=[self._peak_strain, self._peak_force, self._cost, self._predicted_strain], device=dev,
-                )  # fmt: skip
+            peaks = (lists, self._step_strain[t], self._step_force[t]) if cfg.safety else None
+            in_step = peaks if cfg.peaks_in_step else None
+            self.solver.step(self.state, self.state, self._controls[t], cfg.dt, peaks=in_step,
+                             points=(self._points, self._step_points[t]))  # fmt: skip
+            if peaks and in_step is None:
+                lists.launch(self.state.positions, *peaks[1:])
+        wp.launch(
+            K.horizon_cost, dim=M,
+            inputs=[float(w.tracking), float(w.terminal), self._hold, int(cfg.safety), self._strain_soft,
+                    float(task.strain_limit), float(w.strain), self._force_soft, self._force_limit, self._force_weight,
+                    float(w.hard_penalty), int(self._correct_strain), self._goals_eff, self._y_plant,
+                    self._step_points, self._step_strain, self._step_force, self._strain_bias, self._plant_strain],
+            outputs=[self._peak_strain, self._peak_force, self._cost, self._predicted_strain], device=dev,
+        )  # fmt: skip
         launch_importance_weights(cfg.temperature, self._ess_target, self._adaptive, self._hold, self._cost,
                                   self._weights, self._stats)  # fmt: skip
         wp.launch(

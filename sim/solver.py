@@ -18,6 +18,7 @@ from sim import kernels
 from sim.cpu_threads import cut_with_worlds, over_worlds
 from sim.launch import kernel_inputs
 from sim.peaks import WorldPeaks
+from sim.points import EmbeddedPoints
 from sim.types import Control, Model, State
 
 SOLVER_METHODS = ("gauss_seidel", "jacobi")
@@ -209,14 +210,16 @@ class XPBDSolver:
 
     # ------------------------------------------------------------------ stepping
     def step(self, state_in: State, state_out: State, control: Control | None, dt: float,
-             peaks: tuple[WorldPeaks, wp.array, wp.array] | None = None) -> None:  # fmt: skip
+             peaks: tuple[WorldPeaks, wp.array, wp.array] | None = None,
+             points: tuple[EmbeddedPoints, wp.array] | None = None) -> None:  # fmt: skip
         """Advance every world by ``dt`` seconds; grippers move linearly to ``control.gripper_targets``.
 
         ``state_out`` may be ``state_in`` (in-place). ``peaks``: ``(lists, peak_strain, peak_force)`` to also write
         the safety peaks of the new positions (as ``world_peaks``, with the lists of ``peak_lists()`` of a solver of
         a model with the same nodes and tets) into ``peak_strain`` (W,) and ``peak_force`` (W,) N; the fused
-        schedule computes them at the end of its step (no launch of their own). No host synchronisation: safe to
-        capture in a CUDA graph.
+        schedule computes them at the end of its step (no launch of their own). ``points``: ``(points, out)`` to also
+        write the embedded points (``sim.points.EmbeddedPoints``) of the new positions into ``out`` (W, P) vec3, m,
+        likewise. No host synchronisation: safe to capture in a CUDA graph.
         """
         m = self.model
         W = state_in.num_worlds
@@ -233,7 +236,8 @@ class XPBDSolver:
             # the kernel reads the grippers' start from the state and writes their end there last: no copies
             args.update(gripper_start=state_out.gripper_positions, gripper_out=state_out.gripper_positions,
                         num_grippers_out=int(m.num_grippers))  # fmt: skip
-            self._fused.launch(W, args, peaks[0].inputs(*peaks[1:]) if peaks else None)
+            self._fused.launch(W, args, peaks[0].inputs(*peaks[1:]) if peaks else None,
+                               points[0].inputs(points[1]) if points else None)  # fmt: skip
             return
         if m.num_grippers:
             wp.copy(s.gripper_start, state_out.gripper_positions)
@@ -257,6 +261,8 @@ class XPBDSolver:
             self._step_parallel(W, h, s, grip_end, x, v)
         if peaks:
             peaks[0].launch(x, *peaks[1:])
+        if points:
+            points[0].launch(x, points[1])
         if m.num_grippers:
             wp.copy(state_out.gripper_positions, grip_end)
 

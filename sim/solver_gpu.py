@@ -32,6 +32,7 @@ import warp as wp
 from sim.elements import contact_node, place_grasped_node, predict_node, solve_attachment, solve_tet, world_lame
 from sim.launch import kernel_inputs
 from sim.peaks import PeakInputs, block_peaks, no_peaks
+from sim.points import PointInputs, block_points, no_points
 
 wp.set_module_options({"enable_backward": False})
 
@@ -175,16 +176,20 @@ def fused_step_end(
     lane: int,
     nb: int,
     peaks: PeakInputs,
+    points: PointInputs,
     x: wp.array2d(dtype=wp.vec3),
     gripper_end: wp.array2d(dtype=wp.vec3),
     gripper_out: wp.array2d(dtype=wp.vec3),
     num_grippers_out: int,
 ):
     """After ``fused_control_step`` (which ends with a barrier): the safety peaks of positions ``x`` where
-    ``peaks.on`` (uniform over the block, so every lane reaches the reductions), then the grippers' new positions
-    (every lane is done with gripper_start, which may be the same array)."""
+    ``peaks.on`` (uniform over the block, so every lane reaches the reductions) and the embedded points where
+    ``points.on``, then the grippers' new positions (every lane is done with gripper_start, which may be the same
+    array)."""
     if peaks.on != 0:
         block_peaks(w, lane, nb, peaks, x)
+    if points.on != 0:
+        block_points(w, lane, nb, points, x)
     for k in range(lane, num_grippers_out, nb):
         gripper_out[w, k] = gripper_end[w, k]
 
@@ -227,6 +232,8 @@ def step_worlds_fused(
     lambdas: wp.array2d(dtype=wp.vec2),
     # Safety peaks at the step's end (sim.peaks.PeakInputs: the MPPI rollouts'; peaks.on 0: none):
     peaks: PeakInputs,
+    # The embedded points at the step's end (sim.points.PointInputs: the MPPI rollouts' targets; points.on 0: none):
+    points: PointInputs,
     # The grippers' new positions (gripper_end), written last; 0 grippers: none (XPBDSolver.step's copy, in-kernel):
     gripper_out: wp.array2d(dtype=wp.vec3),
     num_grippers_out: int,
@@ -240,7 +247,7 @@ def step_worlds_fused(
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, x, v, x_prev, lambdas,
     )  # fmt: skip
-    fused_step_end(w, lane, nb, peaks, x, gripper_end, gripper_out, num_grippers_out)
+    fused_step_end(w, lane, nb, peaks, points, x, gripper_end, gripper_out, num_grippers_out)
 
 
 def step_worlds_fused_shared(
@@ -281,6 +288,8 @@ def step_worlds_fused_shared(
     lambdas: wp.array2d(dtype=wp.vec2),
     # Safety peaks at the step's end (sim.peaks.PeakInputs: the MPPI rollouts'; peaks.on 0: none):
     peaks: PeakInputs,
+    # The embedded points at the step's end (sim.points.PointInputs: the MPPI rollouts' targets; points.on 0: none):
+    points: PointInputs,
     # The grippers' new positions (gripper_end), written last; 0 grippers: none (XPBDSolver.step's copy, in-kernel):
     gripper_out: wp.array2d(dtype=wp.vec3),
     num_grippers_out: int,
@@ -313,7 +322,7 @@ def step_worlds_fused_shared(
         weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps, iterations,
         gripper_start, gripper_end, xs, v, x_prev, lam,
     )  # fmt: skip
-    fused_step_end(w, lane, nb, peaks, xs, gripper_end, gripper_out, num_grippers_out)
+    fused_step_end(w, lane, nb, peaks, points, xs, gripper_end, gripper_out, num_grippers_out)
     for i in range(lane, num_nodes, nb):
         x[w, i] = xs[w, i]
 
@@ -363,6 +372,8 @@ def _dynamic_shared_py(num_bytes: int):
         lambdas: wp.array2d(dtype=wp.vec2),
         # Safety peaks at the step's end (sim.peaks.PeakInputs: the MPPI rollouts'; peaks.on 0: none):
         peaks: PeakInputs,
+        # The embedded points at the step's end (points.on 0: none):
+        points: PointInputs,
         # The grippers' new positions (gripper_end), written last; 0 grippers: none:
         gripper_out: wp.array2d(dtype=wp.vec3),
         num_grippers_out: int,
@@ -390,7 +401,7 @@ def _dynamic_shared_py(num_bytes: int):
             weights_b, attach_colour_offsets, support_height, support_friction, use_support, h, substeps,
             iterations, gripper_start, gripper_end, xs, v, x_prev, lam,
         )  # fmt: skip
-        fused_step_end(w, lane, nb, peaks, xs, gripper_end, gripper_out, num_grippers_out)
+        fused_step_end(w, lane, nb, peaks, points, xs, gripper_end, gripper_out, num_grippers_out)
         for i in range(lane, num_nodes, nb):
             x[w, i] = xs[w, i]
 
@@ -561,11 +572,14 @@ class FusedStepper:
         self.kernel = fused_kernel(self.shared, fast_math, max_registers, shared_bytes)
         self.node_grasp = wp.array(node_grasp_map(model), dtype=int, device=model.device)
 
-    def launch(self, num_worlds: int, arguments: dict, peaks: PeakInputs | None = None) -> None:
+    def launch(self, num_worlds: int, arguments: dict, peaks: PeakInputs | None = None,
+               points: PointInputs | None = None) -> None:  # fmt: skip
         """One control step of every world in one launch; ``arguments``: ``XPBDSolver.step_arguments``; ``peaks``:
         ``sim.peaks.WorldPeaks.inputs`` to end the step with the safety peaks (its lanes, from the block's positions:
-        no launch and no reload of the positions of their own), or None."""
+        no launch and no reload of the positions of their own), or None; ``points``: ``sim.points.EmbeddedPoints.
+        inputs`` to end it with the embedded points as well, or None."""
         peaks = peaks or no_peaks(self.model.device)
-        inputs = kernel_inputs(self.kernel, **arguments, peaks=peaks, node_grasp=self.node_grasp)
+        points = points or no_points(self.model.device)
+        inputs = kernel_inputs(self.kernel, **arguments, peaks=peaks, points=points, node_grasp=self.node_grasp)
         wp.launch_tiled(self.kernel, dim=[num_worlds], block_dim=self.block_dim, device=self.model.device,
                         inputs=inputs)  # fmt: skip

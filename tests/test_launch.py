@@ -14,6 +14,7 @@ import pytest
 from sim import kernels, solver_gpu
 from sim.launch import kernel_inputs, kernel_params
 from sim.peaks import no_peaks
+from sim.points import no_points
 from sim.scenes import make_scene
 from sim.solver import XPBDSolver
 
@@ -31,9 +32,9 @@ def _types(kernel) -> dict:
             for a in kernel.adj.args}  # fmt: skip
 
 
-# the fused kernels' own parameters: the node -> grasp map (node i's lane places it), the safety peaks of their
-# epilogue (sim.peaks) and the grippers' end positions they write last
-FUSED_ONLY = {"node_grasp", "peaks", "gripper_out", "num_grippers_out"}
+# the fused kernels' own parameters: the node -> grasp map (node i's lane places it), the safety peaks and the
+# embedded points of their epilogue (sim.peaks, sim.points) and the grippers' end positions they write last
+FUSED_ONLY = {"node_grasp", "peaks", "points", "gripper_out", "num_grippers_out"}
 
 
 def test_every_step_kernel_takes_the_step_arguments_by_the_same_names_and_types():
@@ -44,7 +45,8 @@ def test_every_step_kernel_takes_the_step_arguments_by_the_same_names_and_types(
     args = solver.step_arguments(0.01, s, s.gripper_start, s.x_prev, s.x_prev)
     serial = kernels.step_worlds_serial
     assert set(kernel_params(serial)) == set(args)
-    fused_args = {**args, "peaks": no_peaks("cpu"), "node_grasp": 0, "gripper_out": 0, "num_grippers_out": 0}
+    fused_args = {**args, "peaks": no_peaks("cpu"), "points": no_points("cpu"), "node_grasp": 0, "gripper_out": 0,
+                  "num_grippers_out": 0}
     first = None
     for name, kernel in _fused_kernels().items():
         params = kernel_params(kernel)

@@ -10,6 +10,7 @@ import warp as wp
 
 from control import MPPI, MPPIConfig, Plant, Task
 from control import kernels as K
+from control.task import CostWeights
 from control.weights import launch_importance_weights
 from sim import make_scene
 from sim.types import make_control, make_state
@@ -219,6 +220,42 @@ def test_mismatch_changes_the_prediction(scene, plant):
     assert MPPI(scene, _task(scene, plant), MPPIConfig(stiffness_scale=0.7)).model.youngs_modulus.numpy()[0] == (
         pytest.approx(0.7 * scene.material.youngs_modulus)
     )
+
+
+@pytest.mark.parametrize("drift", [False, True])
+def test_horizon_cost_is_tracking_and_safety_of_the_recorded_steps(scene, plant, drift):
+    """With the control weights at 0, every rollout's cost is eq. (1a)'s tracking of the target points its steps
+    recorded plus the safety penalties of their peaks, with the drift correction's hold-world offsets: recomputed
+    here in float64 from the recorded steps (fails if a step, the terminal weight or the hold world is dropped)."""
+    w = CostWeights(control_rate=0.0, smoothness=0.0, strain=5.0e6)
+    task = dataclasses.replace(_task(scene, plant, offset_mm=(9.0, -4.0, 0.0)), weights=w)
+    cfg = MPPIConfig(rollouts=8, horizon=3, seed=2, noise_std=0.004, drift_correction=drift, strain_correction=0.0)
+    m = MPPI(scene, task, cfg)
+    for _ in range(2):
+        m.command(plant.state)
+    H, hold = cfg.horizon, m._hold
+    y = m._step_points.numpy().astype(np.float64)  # (H, M, P)
+    s, f = (a.numpy().astype(np.float64) for a in (m._step_strain, m._step_force))  # (H, M)
+    y_plant = m._y_plant.numpy().astype(np.float64)
+    goals = m._goals_eff.numpy().astype(np.float64)
+    plant_peaks = m._plant_strain.numpy().astype(np.float64)
+    if drift:
+        y = y_plant[None, None] + (y - y[:, hold : hold + 1])
+        s = plant_peaks[0] + np.maximum(s - s[:, hold : hold + 1], 0.0)
+        f = plant_peaks[1] + np.maximum(f - f[:, hold : hold + 1], 0.0)
+    weight = np.full(H, w.tracking)
+    weight[-1] += w.terminal
+    cost = np.einsum("t,tm->m", weight, ((y - goals[None, None]) ** 2).sum(axis=(2, 3)))
+    lim, soft = task.strain_limit, task.strain_margin * task.strain_limit
+    excess = np.maximum(s - soft, 0.0) / lim
+    cost += (w.strain * excess**2 + np.where(s > lim, w.hard_penalty * (1.0 + (s - lim) / lim), 0.0)).sum(axis=0)
+    if np.isfinite(task.force_limit):
+        fl, fs = task.force_limit, task.strain_margin * task.force_limit
+        cost += (w.force * (np.maximum(f - fs, 0.0) / fl) ** 2
+                 + np.where(f > fl, w.hard_penalty * (1.0 + (f - fl) / fl), 0.0)).sum(axis=0)  # fmt: skip
+    assert np.ptp(cost) > 1.0  # the rollouts differ
+    np.testing.assert_allclose(m.costs(), cost, rtol=2e-5)
+    np.testing.assert_allclose(m._peak_strain.numpy(), s.max(axis=0), rtol=1e-6)
 
 
 def test_config_refuses_bad_values():

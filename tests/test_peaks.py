@@ -150,8 +150,8 @@ def test_mppi_rollout_peaks_are_the_diagnostics_peaks():
     for _ in range(2):
         mppi.command(plant)
     s_ref, f_ref = _old_peaks(mppi._measure_solver, mppi.state)  # measured on the original rest shape
-    np.testing.assert_allclose(mppi._step_strain.numpy(), s_ref, rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(mppi._step_force.numpy(), f_ref, rtol=1e-5, atol=1e-5 * f_ref.max())
+    np.testing.assert_allclose(mppi._step_strain.numpy()[-1], s_ref, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(mppi._step_force.numpy()[-1], f_ref, rtol=1e-5, atol=1e-5 * f_ref.max())
 
 
 def test_world_peaks_kernel_compiles_for_hopper(tmp_path):
