@@ -22,7 +22,10 @@ the plant's solver settings; those come first in the ranking. The short plan is 
    grippers by the damped least-squares step
    J^T (J J^T + mu I)^-1 (goal - y), shortened to the rate limit and clipped to the workspace; J follows the
    response by Broyden's rank-one update; a copy whose strain or force reaches ``stop_fraction`` of its limit,
-   or whose targets are within half the tolerance, holds its grippers from then on;
+   or whose targets are within half the tolerance, holds its grippers from then on, as does one whose step falls
+   below ``hold_speed`` of the rate limit (creeping toward a limit, or stuck) or whose largest target error has not
+   fallen by a twentieth of the tolerance in ``patience`` steps (a batch runs until its last copy has settled: before
+   these two, the few copies creeping at a limit kept every batch of the liver at its full 40 steps);
 3. settle: ``settle_steps`` steps holding still.
 
 A candidate's score is ``max(e / tol, 1) + strain_weight s / s_lim + force_weight f / f_lim`` (+ 10 if s or f
@@ -83,6 +86,13 @@ class GraspConfig:
     stop_fraction: float = setting(1.0, "(0, 1]", section="grasp",
                                    help="a copy stops moving at this fraction of its strain or force limit (it slows "
                                         "down over the last quarter of the limit before)")
+    hold_speed: float = setting(0.05, "[0, 1)", section="grasp",
+                                help="a copy whose step falls below this fraction of the rate limit (slowed down at "
+                                     "a limit, or stuck) holds its grippers from then on (0: only a reached goal or "
+                                     "a limit stops it)")
+    patience: int = setting(5, "[0, 200]", section="grasp",
+                            help="a copy whose largest target error has not fallen by a twentieth of the tolerance "
+                                 "in this many steps holds its grippers from then on (0: never)")
     strain_weight: float = setting(0.5, ">= 0", section="grasp", help="weight of peak strain / limit in the score")
     force_weight: float = setting(0.25, ">= 0", section="grasp", help="weight of peak force / limit in the score")
     pair_top: int = setting(6, "[1, 256]", section="grasp",
@@ -270,6 +280,8 @@ class GraspSelector:
         # each copy's result is taken ``settle_steps`` after it last moved (or at the end): a copy's plan does not
         # depend on the others of its batch, though the batch runs until the last one has settled
         last_move = np.full(C, -1)
+        held = np.zeros(C, bool)
+        e_hist: list[np.ndarray] = []  # (C,) largest target error before each plan step
         y_hist, g_hist, s_hist, f_hist = [], [], [], []
         k = 0
         while k < plan_steps + cfg.settle_steps:
@@ -290,6 +302,13 @@ class GraspSelector:
                 d = np.zeros((C, G, 3))
             new = np.clip(grip + d, lo, hi)
             d = new - grip
+            if k < plan_steps:  # creeping toward a limit, stuck or not getting closer: the rest changes little
+                held |= (np.linalg.norm(d, axis=2).max(axis=1) < cfg.hold_speed * self.rate_limit) & ~done
+                e_hist.append(np.linalg.norm(err.reshape(C, P, 3), axis=2).max(axis=1))
+                if cfg.patience and k >= cfg.patience:
+                    held |= e_hist[-1] > e_hist[-1 - cfg.patience] - 0.05 * task.tolerance
+                d[held] = 0.0
+                new = grip + d
             last_move[np.abs(d).reshape(C, -1).max(axis=1) > 1e-7] = k
 
             def advance(ch: CopyChunk, new: np.ndarray = new) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -30,7 +30,8 @@ def test_schema_is_the_config_fields_with_a_section():
                            "probe_step", "step_limit", "factor_range", "observe"},
         "grasp": {"candidates", "local_candidates", "local_radius_mm", "target_clearance_mm", "plan_steps",
                   "settle_steps", "probe_mm", "damping",
-                  "stop_fraction", "strain_weight", "force_weight", "pair_top", "rate_limit_mm", "substeps",
+                  "stop_fraction", "hold_speed", "patience", "strain_weight", "force_weight", "pair_top",
+                  "rate_limit_mm", "substeps",
                   "iterations", "youngs_modulus", "max_copies", "gravity", "refine", "refine_substeps",
                   "refine_iterations", "keep_margin"},
     }  # fmt: skip
