@@ -51,7 +51,9 @@ if [[ $MODE == bench ]]; then
       "tests/test_peaks.py::test_screened_strain_peaks_are_the_unscreened_ones_on_cuda" \
       "tests/test_peaks.py::test_fused_step_epilogue_writes_the_world_peaks_on_cuda" \
       "tests/test_peaks.py::test_world_peaks_match_the_diagnostics_path_on_cuda" \
-      "tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches" 2>&1 \
+      "tests/test_grasp.py::test_the_servo_replayed_from_a_cuda_graph_scores_as_plain_launches" \
+      "tests/test_points.py::test_fused_step_epilogue_writes_the_embedded_points_on_cuda" \
+      "tests/test_mppi.py::test_cuda_graph_replay_matches_eager_on_cuda" 2>&1 \
       | tee "$OUT/pytest.txt" | tail -n 4
   fi
   echo "=== 1. coarse liver, M = $M: lanes per world ($(el)s)"

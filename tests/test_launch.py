@@ -45,8 +45,14 @@ def test_every_step_kernel_takes_the_step_arguments_by_the_same_names_and_types(
     args = solver.step_arguments(0.01, s, s.gripper_start, s.x_prev, s.x_prev)
     serial = kernels.step_worlds_serial
     assert set(kernel_params(serial)) == set(args)
-    fused_args = {**args, "peaks": no_peaks("cpu"), "points": no_points("cpu"), "node_grasp": 0, "gripper_out": 0,
-                  "num_grippers_out": 0}
+    fused_args = {
+        **args,
+        "peaks": no_peaks("cpu"),
+        "points": no_points("cpu"),
+        "node_grasp": 0,
+        "gripper_out": 0,
+        "num_grippers_out": 0,
+    }
     first = None
     for name, kernel in _fused_kernels().items():
         params = kernel_params(kernel)
