@@ -60,9 +60,9 @@ wp.set_module_options({"enable_backward": False})
 @dataclass(frozen=True)
 class GraspConfig:
     """Grasp-selection settings (SI units); each field's unit, bounds and meaning are its ``setting``
-    (``control.settings.describe(GraspConfig)``), checked on construction. ``GraspConfig.gpu()``: 256 candidates,
-    16 refined. Two grippers share the candidate budget (the triangulation took 42-45 s on the 2-core CPU with 32 + 16
-    per gripper, over its 30 s)."""
+    (``control.settings.describe(GraspConfig)``), checked on construction. ``GraspConfig.gpu()``: 128 + 32
+    candidates, 8 refined. Two grippers share the candidate budget (the triangulation took 42-45 s on the 2-core CPU
+    with 32 + 16 per gripper, over its 30 s)."""
 
     # fmt: off
     candidates: int = setting(32, "[1, 4096]", section="grasp", label="Grasp candidates", step=1,
@@ -125,8 +125,10 @@ class GraspConfig:
 
     @classmethod
     def gpu(cls, **kw) -> GraspConfig:
-        """A GPU's budget: 256 + 64 candidates (split among the grippers), the best 16 refined."""
-        return cls(**{"candidates": 256, "local_candidates": 64, "refine": 16, **kw})
+        """A GPU's budget: 128 + 32 candidates (split among the grippers), the best 8 refined (on an H200, session 14:
+        liver_1 and liver_4 on liver-fine in 1.84 and 1.65 s, the same best grasps as with 256 + 64 and 16 refined in
+        1.97 and 2.41 s)."""
+        return cls(**{"candidates": 128, "local_candidates": 32, "refine": 8, **kw})
 
     @classmethod
     def for_device(cls, device: str, **kw) -> GraspConfig:

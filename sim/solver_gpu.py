@@ -471,13 +471,31 @@ def fits_shared(model) -> bool:
     return model.num_nodes <= SHARED_NODE_CAPACITY
 
 
-def default_block_dim(model, device: str) -> int:
-    """Threads per world: the largest colour rounded up to a warp (32), at most 256; 1 on CPU unless
-    ``wp.config.enable_cpu_blocks`` (then 8, enough to exercise the barriers)."""
+def default_block_dim(model, device: str, num_worlds: int | None = None) -> int:
+    """Threads per world: the largest colour rounded up to a warp (32), at most 256, and at least ``WIDE_LANES`` where
+    the card holds all ``num_worlds`` worlds at once at that width (one wave); 1 on CPU unless
+    ``wp.config.enable_cpu_blocks`` (then 8, enough to exercise the barriers).
+
+    Why wider than the largest colour: the node phases (predict, contact, velocity) take nodes / lanes rounds, and
+    while one wave holds every world the extra warps cost nothing else. Measured on an H200 (session 14,
+    bench/results/h200_session14.md), MPPI iteration: the coarse liver at M = 300 1.48-1.53 ms at 128 lanes against
+    1.52-1.57 at its 96, the patch 0.72 against 0.81 at its 64; at M = 700 (two waves at 128 lanes) 128 was the
+    slower: 2.96 against 2.16 ms, 1.29 against 0.97."""
     if wp.get_device(device).is_cpu:
         return 8 if wp.config.enable_cpu_blocks else 1
     largest = int((np.diff(model.tet_colour_offsets) + np.diff(model.attach_colour_offsets)).max(initial=1))
-    return int(min(256, max(32, -(-largest // 32) * 32)))
+    return world_lanes(largest, num_worlds)
+
+
+WIDE_LANES = 128
+
+
+def world_lanes(largest: int, num_worlds: int | None = None) -> int:
+    """``default_block_dim`` of a colouring whose largest colour (tets + attachments) has ``largest`` elements."""
+    lanes = int(min(256, max(32, -(-int(largest) // 32) * 32)))
+    if num_worlds is not None and lanes < WIDE_LANES and num_worlds <= resident_worlds(WIDE_LANES):
+        lanes = WIDE_LANES
+    return lanes
 
 
 # Hopper occupancy, for choosing lanes per world (bench/fused_sass.py counts the fused kernels: 125 registers per
@@ -532,7 +550,7 @@ class FusedStepper:
 
     Args:
         model: the scene.
-        block_dim: threads per world (1..1024; default ``default_block_dim``).
+        block_dim: threads per world (1..1024; default ``default_block_dim`` of each launch's world count).
         shared: positions (and multipliers where they fit) in shared memory: the static 24 kB buffer
             (``fits_shared(model)``), or a dynamic one of ``shared_bytes``.
         fast_math: the kernel compiled with fast math.
@@ -566,7 +584,7 @@ class FusedStepper:
             raise ValueError(f"fused_shared needs num_nodes <= {SHARED_NODE_CAPACITY} (the static buffer), the model "
                              f"has {model.num_nodes}: give fused_shared_bytes for a dynamic one")  # fmt: skip
         self.model = model
-        self.block_dim = int(block_dim) if block_dim else default_block_dim(model, model.device)
+        self.block_dim = int(block_dim) if block_dim else None  # None: default_block_dim by the launch's worlds
         self.shared = bool(shared)
         self.shared_bytes = shared_bytes
         self.kernel = fused_kernel(self.shared, fast_math, max_registers, shared_bytes)
@@ -581,5 +599,6 @@ class FusedStepper:
         peaks = peaks or no_peaks(self.model.device)
         points = points or no_points(self.model.device)
         inputs = kernel_inputs(self.kernel, **arguments, peaks=peaks, points=points, node_grasp=self.node_grasp)
-        wp.launch_tiled(self.kernel, dim=[num_worlds], block_dim=self.block_dim, device=self.model.device,
+        lanes = self.block_dim or default_block_dim(self.model, self.model.device, num_worlds)
+        wp.launch_tiled(self.kernel, dim=[num_worlds], block_dim=lanes, device=self.model.device,
                         inputs=inputs)  # fmt: skip

@@ -248,6 +248,17 @@ def test_colour_cap_plan_follows_mesh_size_and_worlds():
     assert choose_colour_cap(plan, 300) == 128  # 300 > 264 resident at 256 lanes: two waves
 
 
+def test_lanes_per_world_widen_to_128_while_one_wave_holds_every_world():
+    from sim.solver_gpu import resident_worlds, world_lanes
+
+    one_wave = resident_worlds(128)  # 528
+    assert world_lanes(94) == 96 and world_lanes(48) == 64 and world_lanes(200) == 224  # the colour, to a warp
+    assert world_lanes(94, 300) == 128 and world_lanes(48, one_wave) == 128  # one wave at 128 lanes: widened
+    assert world_lanes(94, one_wave + 1) == 96 and world_lanes(48, 700) == 64  # two waves: the colour's width
+    assert world_lanes(128, 300) == 128 and world_lanes(200, 300) == 224  # never narrower than the colour
+    assert world_lanes(1, 1) == 128 and world_lanes(1) == 32
+
+
 def test_fused_places_a_node_held_by_two_grippers_as_the_serial_kernel(cpu_blocks):
     """Node i's lane places it (sim.solver_gpu.node_grasp_map): a node that two grippers hold ends where the serial
     kernel's placement in grasp order leaves it (its last grasp), bit for bit, with the grippers moving apart."""
