@@ -239,25 +239,6 @@ def world_peaks(
 
 
 @wp.kernel
-def plant_peak(
-    # Data in:
-    strain: wp.array2d(dtype=float),
-    force: wp.array2d(dtype=wp.vec3),
-    # Data out:
-    out: wp.array(dtype=float),
-):
-    """out = [the plant's (world 0) peak strain, largest gripper force (N)] now (one thread)."""
-    s = wp.float32(-1.0e30)
-    for t in range(strain.shape[1]):
-        s = wp.max(s, strain[0, t])
-    f = wp.float32(0.0)
-    for g in range(force.shape[1]):
-        f = wp.max(f, wp.length(force[0, g]))
-    out[0] = s
-    out[1] = f
-
-
-@wp.kernel
 def update_strain_bias(
     # In:
     rate: float,

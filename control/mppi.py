@@ -233,6 +233,8 @@ class MPPI:
         self._step_force = wp.zeros((H, M), dtype=float, device=dev)
         self._plant_strain = wp.zeros(2, dtype=float, device=dev)  # [peak strain, peak gripper force N]
         self._plant_peaks = wp.zeros(2, dtype=float, device=dev)  # the same with the plant's material (filter)
+        self._plant_strain_views = (self._plant_strain[0:1], self._plant_strain[1:2])  # world_peaks' (1,) outputs
+        self._plant_peaks_views = (self._plant_peaks[0:1], self._plant_peaks[1:2])
         # [s_prev, f_prev N, L_s 1/m, L_f N/m, c_s, c_f N]
         self._sensitivity = wp.zeros(6, dtype=float, device=dev)
         self._gripper_prev = wp.zeros(G, dtype=wp.vec3, device=dev)
@@ -383,14 +385,12 @@ class MPPI:
                     float(cfg.integral_radius), float(cfg.integral_cap), self._goals, plant_state.positions],
             outputs=[self._goal_offset, self._goals_eff, self._y_plant], device=dev,
         )  # fmt: skip
+        # the plant's peak strain and gripper force now, [strain, force N], each in one launch (world_peaks: the max
+        # of compute_diagnostics' safety strain and gripper force, without its per-tet fields)
         if self._hold >= 0 and cfg.safety:
-            d = self._measure_solver.compute_diagnostics(plant_state)
-            wp.launch(K.plant_peak, dim=1, inputs=[d.safety_strain, d.gripper_force], outputs=[self._plant_strain],
-                      device=dev)  # fmt: skip
+            self._measure_solver.world_peaks(plant_state, *self._plant_strain_views)
         if self._filter:
-            d = self._plant_solver.compute_diagnostics(plant_state)
-            wp.launch(K.plant_peak, dim=1, inputs=[d.safety_strain, d.gripper_force], outputs=[self._plant_peaks],
-                      device=dev)  # fmt: skip
+            self._plant_solver.world_peaks(plant_state, *self._plant_peaks_views)
             wp.launch(
                 K.update_sensitivity, dim=1,
                 inputs=[float(MIN_MEASURED_STEP * cfg.rate_limit), float(cfg.sensitivity_memory), *self._drift0,
