@@ -25,6 +25,7 @@ from control.settings import setting, validate
 from control.task import Task
 from control.weights import launch_importance_weights
 from sim.mesh import COLOURINGS
+from sim.peaks import WorldPeaks
 from sim.points import EmbeddedPoints
 from sim.scenes import Scene
 from sim.solver import XPBDSolver, reset_worlds, rest_at_state, with_own_rest_shape
@@ -46,6 +47,9 @@ def same_tets(tet: np.ndarray, tets_from: np.ndarray, tets_to: np.ndarray) -> np
         return np.asarray(tet, int)
     row = {tuple(t): i for i, t in enumerate(np.asarray(tets_to).tolist())}
     return np.array([row[tuple(t)] for t in np.asarray(tets_from)[np.asarray(tet, int)].tolist()], int)
+
+
+PLANT_PEAK_LANES = 256  # lanes of the plant's one-world safety peaks on CUDA (the most at any register count)
 
 
 @dataclass
@@ -235,6 +239,9 @@ class MPPI:
         self._plant_peaks = wp.zeros(2, dtype=float, device=dev)  # the same with the plant's material (filter)
         self._plant_strain_views = (self._plant_strain[0:1], self._plant_strain[1:2])  # world_peaks' (1,) outputs
         self._plant_peaks_views = (self._plant_peaks[0:1], self._plant_peaks[1:2])
+        # the plant's peaks (predictor's material, plant's): one world, one block for every tet, so the widest block
+        lanes = PLANT_PEAK_LANES if wp.get_device(dev).is_cuda else None
+        self._plant_lists = (WorldPeaks(self._measure_model, lanes), WorldPeaks(self._plant_model, lanes))
         # [s_prev, f_prev N, L_s 1/m, L_f N/m, c_s, c_f N]
         self._sensitivity = wp.zeros(6, dtype=float, device=dev)
         self._gripper_prev = wp.zeros(G, dtype=wp.vec3, device=dev)
@@ -388,9 +395,9 @@ class MPPI:
         # the plant's peak strain and gripper force now, [strain, force N], each in one launch (world_peaks: the max
         # of compute_diagnostics' safety strain and gripper force, without its per-tet fields)
         if self._hold >= 0 and cfg.safety:
-            self._measure_solver.world_peaks(plant_state, *self._plant_strain_views)
+            self._plant_lists[0].launch(plant_state.positions, *self._plant_strain_views)
         if self._filter:
-            self._plant_solver.world_peaks(plant_state, *self._plant_peaks_views)
+            self._plant_lists[1].launch(plant_state.positions, *self._plant_peaks_views)
             wp.launch(
                 K.update_sensitivity, dim=1,
                 inputs=[float(MIN_MEASURED_STEP * cfg.rate_limit), float(cfg.sensitivity_memory), *self._drift0,
