@@ -4,7 +4,8 @@
 # The MPPI iteration at M = 300 with the plant's peaks from compute_diagnostics (.devold/: control/mppi.py and
 # control/kernels.py of b50e207, copied over a copy of this tree in /tmp/old) against world_peaks (this tree), in
 # alternating processes (run-to-run spread is about 5 %), on the coarse liver (issue 15's 1.5 ms) and once on
-# liver-fine; first the CUDA tests of the MPPI graph replay and the fused epilogue.
+# liver-fine; first the CUDA tests of the MPPI graph replay and the fused epilogue. Make .devold/ first:
+#   mkdir -p .devold && git show b50e207:control/mppi.py > .devold/mppi.py && git show b50e207:control/kernels.py > .devold/kernels.py
 # Dry run on the CPU: GPU14_DEVICE=cpu OUT=/tmp/g14 bash bench/gpu_session14.sh
 set -u
 DEV=${GPU14_DEVICE:-cuda}
