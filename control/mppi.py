@@ -198,7 +198,6 @@ class MPPI:
             self.model = self._measure_model
         self.solver = XPBDSolver(self.model, substeps=cfg.substeps, iterations=cfg.iterations)
         self._plant_model = scene.build(device=device)
-        self._plant_solver = XPBDSolver(self._plant_model, substeps=1, iterations=1)
         M, H, G = cfg.rollouts, cfg.horizon, self.model.num_grippers
         if G == 0:
             raise ValueError("the scene has no gripper to control")
