@@ -1,9 +1,10 @@
 """Points embedded in tets (the task's targets): y_p = sum_k beta_k x[tet_p, k], per world.
 
 ``XPBDSolver.step(..., points=...)`` writes them for the new positions: the fused schedule at the end of its step,
-from the block's own positions (no launch of their own: the MPPI rollout's per-step cost kernels were two graph
-nodes per step, about 2 % of the coarse liver's iteration on an H200), the other schedules by ``embed_points``
-after the step. Units: m.
+from the block's own positions (no launch of their own), the other schedules by ``embed_points`` after the step.
+The MPPI rollout's costs are then one kernel after the horizon (``control.kernels.horizon_cost``) instead of two
+graph nodes per step: the coarse liver's iteration at M = 300 and 128 lanes went from 1.525 to 1.477 ms on an H200
+(session 14, two processes on two leases: bench/results/h200_session14.md). Units: m.
 """
 
 from __future__ import annotations
