@@ -288,6 +288,7 @@ class GraspSelector:
         k = 0
         while k < plan_steps + cfg.settle_steps:
             err = (goals - y).reshape(C, 3 * P)
+            e_now = np.linalg.norm(err.reshape(C, P, 3), axis=2).max(axis=1)  # (C,) largest target error
             if k < plan_steps:
                 JJt = J @ np.swapaxes(J, 1, 2) + cfg.damping * np.eye(3 * P)[None]
                 d = (np.swapaxes(J, 1, 2) @ np.linalg.solve(JJt, err[..., None]))[..., 0].reshape(C, G, 3)
@@ -298,7 +299,7 @@ class GraspSelector:
                 rate = self.rate_limit * np.minimum(speed_s, speed_f)[:, None, None]
                 norm = np.linalg.norm(d, axis=2, keepdims=True)
                 d *= np.minimum(1.0, rate / np.maximum(norm, 1e-12))
-                done = np.linalg.norm(err.reshape(C, P, 3), axis=2).max(axis=1) < 0.5 * task.tolerance
+                done = e_now < 0.5 * task.tolerance
                 d[done] = 0.0
             else:
                 d = np.zeros((C, G, 3))
@@ -306,7 +307,7 @@ class GraspSelector:
             d = new - grip
             if k < plan_steps:  # creeping toward a limit, stuck or not getting closer: the rest changes little
                 held |= (np.linalg.norm(d, axis=2).max(axis=1) < cfg.hold_speed * self.rate_limit) & ~done
-                e_hist.append(np.linalg.norm(err.reshape(C, P, 3), axis=2).max(axis=1))
+                e_hist.append(e_now)
                 if cfg.patience and k >= cfg.patience:
                     held |= e_hist[-1] > e_hist[-1 - cfg.patience] - 0.05 * task.tolerance
                 d[held] = 0.0

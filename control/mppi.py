@@ -239,8 +239,8 @@ class MPPI:
         self._plant_strain_views = (self._plant_strain[0:1], self._plant_strain[1:2])  # world_peaks' (1,) outputs
         self._plant_peaks_views = (self._plant_peaks[0:1], self._plant_peaks[1:2])
         # the plant's peaks (predictor's material, plant's): one world, one block for every tet, so the widest block
-        lanes = PLANT_PEAK_LANES if wp.get_device(dev).is_cuda else None
-        self._plant_lists = (WorldPeaks(self._measure_model, lanes), WorldPeaks(self._plant_model, lanes))
+        self._plant_lanes = PLANT_PEAK_LANES if wp.get_device(dev).is_cuda else None
+        self._plant_lists = (self._measure_solver.peak_lists(), WorldPeaks(self._plant_model, self._plant_lanes))
         # [s_prev, f_prev N, L_s 1/m, L_f N/m, c_s, c_f N]
         self._sensitivity = wp.zeros(6, dtype=float, device=dev)
         self._gripper_prev = wp.zeros(G, dtype=wp.vec3, device=dev)
@@ -394,7 +394,7 @@ class MPPI:
         # the plant's peak strain and gripper force now, [strain, force N], each in one launch (world_peaks: the max
         # of compute_diagnostics' safety strain and gripper force, without its per-tet fields)
         if self._hold >= 0 and cfg.safety:
-            self._plant_lists[0].launch(plant_state.positions, *self._plant_strain_views)
+            self._plant_lists[0].launch(plant_state.positions, *self._plant_strain_views, block_dim=self._plant_lanes)
         if self._filter:
             self._plant_lists[1].launch(plant_state.positions, *self._plant_peaks_views)
             wp.launch(

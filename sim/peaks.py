@@ -303,13 +303,15 @@ class WorldPeaks:
             self._inputs[key] = p
         return self._inputs[key]
 
-    def launch(self, x: wp.array, peak_strain: wp.array, peak_force: wp.array) -> None:
-        """peak_strain (W,) and peak_force (W,) N for positions ``x`` (W, N) vec3, m. No host sync."""
+    def launch(self, x: wp.array, peak_strain: wp.array, peak_force: wp.array, block_dim: int | None = None) -> None:
+        """peak_strain (W,) and peak_force (W,) N for positions ``x`` (W, N) vec3, m, with ``block_dim`` lanes per world
+        (default the lists' own). No host sync."""
         W = x.shape[0]
+        lanes = int(block_dim) if block_dim else self.block_dim
         if peak_strain.shape[0] != W or peak_force.shape[0] != W:
             raise ValueError(f"peak arrays must have {W} entries, got {peak_strain.shape} and {peak_force.shape}")
         dev = wp.get_device(self.model.device)
-        if dev.is_cpu and self.block_dim == 1:  # one thread per world, the worlds split among the cores
+        if dev.is_cpu and lanes == 1:  # one thread per world, the worlds split among the cores
             material = (self.model.youngs_modulus, self.model.poisson_ratio)
             cut = cut_with_worlds([a.shape[0] for a in material], W)  # a material per world is cut with the worlds
 
@@ -323,7 +325,7 @@ class WorldPeaks:
             else:
                 launch(0, W)
             return
-        wp.launch_tiled(world_peaks_tiled, dim=[W], block_dim=self.block_dim, device=dev,
+        wp.launch_tiled(world_peaks_tiled, dim=[W], block_dim=lanes, device=dev,
                         inputs=[self.inputs(peak_strain, peak_force), x])  # fmt: skip
 
 

@@ -585,6 +585,7 @@ class FusedStepper:
                              f"has {model.num_nodes}: give fused_shared_bytes for a dynamic one")  # fmt: skip
         self.model = model
         self.block_dim = int(block_dim) if block_dim else None  # None: default_block_dim by the launch's worlds
+        self._lanes: dict[int, int] = {}  # world count -> default_block_dim
         self.shared = bool(shared)
         self.shared_bytes = shared_bytes
         self.kernel = fused_kernel(self.shared, fast_math, max_registers, shared_bytes)
@@ -599,6 +600,8 @@ class FusedStepper:
         peaks = peaks or no_peaks(self.model.device)
         points = points or no_points(self.model.device)
         inputs = kernel_inputs(self.kernel, **arguments, peaks=peaks, points=points, node_grasp=self.node_grasp)
-        lanes = self.block_dim or default_block_dim(self.model, self.model.device, num_worlds)
+        lanes = self.block_dim or self._lanes.get(num_worlds)
+        if lanes is None:  # (once per world count: the colour sizes are the model's)
+            lanes = self._lanes[num_worlds] = default_block_dim(self.model, self.model.device, num_worlds)
         wp.launch_tiled(self.kernel, dim=[num_worlds], block_dim=lanes, device=self.model.device,
                         inputs=inputs)  # fmt: skip
