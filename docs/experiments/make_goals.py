@@ -15,8 +15,6 @@ keeps a margin) and its gripper force at most FORCE_CAP on the CPU liver, and wi
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 
 from control.plant import Plant
@@ -117,5 +115,11 @@ def triangulation() -> None:
 
 
 if __name__ == "__main__":
+    import argparse
+
+    parts = {"patch": patch, "liver": liver, "triangulation": triangulation}
+    ap = argparse.ArgumentParser(prog="python -m docs.experiments.make_goals", description=__doc__.splitlines()[0])
+    ap.add_argument("part", nargs="?", default="liver", choices=list(parts), help="which scenarios (default: liver)")
+    args = ap.parse_args()
     configure_warp()
-    {"patch": patch, "liver": liver, "triangulation": triangulation}[sys.argv[1] if len(sys.argv) > 1 else "liver"]()
+    parts[args.part]()
