@@ -20,6 +20,7 @@ COMMANDS = {
     "settle": "app.cmd_settle:settle_cmd",
     "run": "app.cmd_run:run_cmd",
     "experiment": "app.cmd_experiment:experiment_cmd",
+    "sweep": "app.cmd_sweep:sweep_cmd",
     "demo": "app.demo:demo_cmd",
     "bench": "app.cmd_bench:bench_cmd",
 }
@@ -111,7 +112,7 @@ def _dispatch(argv: list[str]) -> None:
         raise SystemExit(f"error: unknown subcommand {argv[0]!r}; allowed: {', '.join(COMMANDS)} (default: serve)")
     if not argv or argv[0].startswith("-"):
         argv = ["serve", *argv]
-    # only the chosen subcommand's module is imported: a headless job (run, experiment, bench) needs no viser
+    # only the chosen subcommand's module is imported: a headless job (run, experiment, sweep, bench) needs no viser
     chosen = {argv[0]: _load(COMMANDS[argv[0]])}
     with one_line_parse_errors(f"tissue-mppi {argv[0]}"):
         result = tyro.extras.subcommand_cli_from_dict(chosen, args=argv, prog="tissue-mppi")

@@ -1,5 +1,10 @@
 """The paper's protocol (section V) run on the shipped scenarios: the planned runs, a run log to resume from
-(runs.jsonl), and the report at the end (``control.experiment_report``)."""
+(runs.jsonl), and the report at the end (``control.experiment_report``).
+
+The protocol is the shipped sweep ``control/sweeps/paper_protocol.toml``: ``plan`` reads it, sets its groups' seeds,
+iterations, rollout budgets, device and mesh from a ``Protocol`` and expands it (``control.sweep.expand``); the runs go
+through the sweep's in-process engine (``control.sweep.run_each``) and its run log (``control.sweep``'s records).
+``PlannedRun.key`` keeps the form of earlier runs.jsonl files, so that ``--resume`` still takes their runs."""
 
 from __future__ import annotations
 
@@ -14,11 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from control.experiment_report import write_report
-from control.protocol import LIVER, PATCH, Protocol
+from control.protocol import Protocol
 from control.runner import RunResult, run_scenario
 from control.scenario import ScenarioError, load_scenario
-from sim.files import append_jsonl, atomic_write, dumps, read_jsonl
-from sim.interrupt import graceful_sigint
+from control.sweep import SweepRun, append_record, expand, finished, read_records, run_each
+from control.sweep_file import SWEEP_DIR, Sweep, load_sweep
+
+PAPER_SWEEP = SWEEP_DIR / "paper_protocol.toml"
+LIVER_GROUPS = ("liver", "liver_plain", "triangulation")  # run on the protocol's liver scene (coarse or fine)
 
 
 def _run(name: str, log: Callable[[str], None], config: dict | None = None, scene_variant=None, *,
@@ -58,30 +66,46 @@ class PlannedRun:
         return json.dumps(parts + ([self.settings] if self.settings else []), sort_keys=True)
 
 
+def protocol_sweep(p: Protocol) -> Sweep:
+    """The shipped paper_protocol sweep with ``p``'s numbers: seeds per group (``repeats``, ``plain_repeats``,
+    ``sweep_repeats``, ``liver_repeats``; the liver's plain runs seed 0), the patch runs' iterations, the sweep's M,
+    the device, the liver's mesh and ``config``; groups ``p`` switches off (or gives no seeds) are left out."""
+    sweep = load_sweep(PAPER_SWEEP)
+    seeds = lambda n: tuple(range(n))
+    patch_set = {"max_iterations": p.max_iterations}
+    fine = {None: "cuda", True: True, False: False}[p.fine_liver]
+    changes = {
+        "patch": {"seeds": seeds(p.repeats), "run": patch_set},
+        "patch_plain": {"seeds": seeds(p.plain_repeats), "run": patch_set},
+        "sweep": {"seeds": seeds(p.sweep_repeats), "run": patch_set,
+                  "vary": {"controller.rollouts": tuple(p.rollout_sweep)}},
+        "liver": {"seeds": seeds(p.liver_repeats) if p.liver else (), "fine_scene": fine},
+        "liver_plain": {"seeds": (0,) if p.liver and p.liver_plain else (), "fine_scene": fine},
+        "triangulation": {"seeds": seeds(p.liver_repeats) if p.triangulation else (), "fine_scene": fine},
+    }  # fmt: skip
+    for g in sweep.groups:
+        c = dict(changes[g.name])
+        if not c["seeds"] or any(not v for v in c.get("vary", {}).values()):
+            sweep = sweep.replace_group(g.name, remove=True)
+            continue
+        run = {**g.settings.get("run", {}), **c.pop("run", {}), "device": p.device}
+        sweep = sweep.replace_group(g.name, settings={**g.settings, "run": run}, config=dict(p.config), **c)
+    return sweep
+
+
 def plan(p: Protocol) -> list[PlannedRun]:
     """Every run of the protocol in order: patch (improved), patch_plain, sweep_M, liver, liver_plain,
-    triangulation."""
-    runs: list[PlannedRun] = []
-    common = {"device": p.device, "max_iterations": p.max_iterations}
-    for name in PATCH:
-        runs += [PlannedRun("patch", name, p.config, {"seed": s, **common}) for s in range(p.repeats)]
-    for name in PATCH:
-        runs += [PlannedRun("patch_plain", name, p.config, {"seed": s, "variant": "plain", **common})
-                 for s in range(p.plain_repeats)]  # fmt: skip
-    for m in p.rollout_sweep:
-        runs += [PlannedRun(f"sweep_{m}", n, p.config, {"seed": s, "rollouts": m, **common})
-                 for n in PATCH for s in range(p.sweep_repeats)]  # fmt: skip
-    liver = {"device": p.device}
-    tag = p.liver_scene_variant("liver")  # the liver runs' scene (liver or liver-fine) is part of their key
-    seeds = range(p.liver_repeats)
-    if p.liver:
-        runs += [PlannedRun("liver", n, p.config, {"seed": s, **liver}, tag) for n in LIVER for s in seeds]
-    if p.liver and p.liver_plain:  # --no-liver skips the liver's plain runs too
-        runs += [PlannedRun("liver_plain", n, p.config, {"seed": 0, "variant": "plain", "max_iterations": 60,
-                                                          **liver}, tag) for n in LIVER]  # fmt: skip
-    if p.triangulation:
-        runs += [PlannedRun("triangulation", "triangulation", p.config, {"seed": s, **liver}, tag) for s in seeds]
-    return [dataclasses.replace(r, settings=p.settings) for r in runs] if p.settings else runs
+    triangulation (``protocol_sweep`` expanded)."""
+    return [_planned(r, p) for r in expand(protocol_sweep(p))]
+
+
+def _planned(run: SweepRun, p: Protocol) -> PlannedRun:
+    """A sweep run as the protocol names it: group sweep_M for the sweep, the settings the protocol sets as scenario
+    overrides (seed, device, iterations, variant, M), ``p.settings`` (``--set``) apart, the liver scene's tag."""
+    group = f"sweep_{run.params['controller.rollouts']}" if run.group == "sweep" else run.group
+    overrides = {key: value for table in run.settings.values() for key, value in table.items()}
+    scene = p.liver_scene_variant("liver") if run.group in LIVER_GROUPS else ""
+    return PlannedRun(group, run.name, run.config or p.config, overrides, scene, p.settings)
 
 
 class Interrupted(KeyboardInterrupt):
@@ -107,20 +131,15 @@ def run_protocol(
     """
     out: dict[str, list[RunResult | None]] = {"patch": [], "patch_plain": []}
     runs = plan(p)
+
+    def execute(r: PlannedRun, stop) -> RunResult | None:  # Ctrl-C ends the run at its next iteration (dropped)
+        extra = {"scene_variant": p.liver_scene_variant} if r.scene else {}
+        extra |= {"settings": r.settings} if r.settings else {}
+        return _run(r.name, log, r.config, progress=lambda *_: stop.check(), **extra, **r.overrides)
+
     try:
-        with graceful_sigint("Ctrl-C: stopping; the runs finished so far are kept (again: at once)") as stop:
-            for r in runs:
-                out.setdefault(r.group, [])
-                if done is not None and r.key in done:
-                    result = done[r.key]
-                else:  # Ctrl-C ends the current run at its next iteration (it is dropped) and the protocol
-                    extra = {"scene_variant": p.liver_scene_variant} if r.scene else {}
-                    extra |= {"settings": r.settings} if r.settings else {}
-                    result = _run(r.name, log, r.config, progress=lambda *_: stop.check(), **extra, **r.overrides)
-                out[r.group].append(result)
-                if result is not None and on_result is not None and r.key not in (done or {}):
-                    on_result(r, result)
-                stop.check()
+        for r, result, _ in run_each(runs, execute, done=done, on_finished=on_result):
+            out.setdefault(r.group, []).append(result)
     except KeyboardInterrupt:
         raise Interrupted(out, len(runs)) from None
     return out
@@ -147,14 +166,7 @@ _FLOAT_FIELDS = {"wall_time_s", "setup_time_s", "time_per_iteration_s", "peak_st
 def load_runs(out_dir: Path) -> dict[str, RunResult]:
     """Finished runs recorded in ``out_dir``/runs.jsonl, by ``PlannedRun.key``; a last line cut short (the
     process was killed while writing it) is dropped from the file."""
-    path = Path(out_dir) / RUNS_LOG
-    if not path.exists():
-        return {}
-    records = read_jsonl(path)
-    text = "".join(dumps(r) + "\n" for r in records)
-    if path.read_text(encoding="utf-8") != text:
-        atomic_write(path, text)  # rewrite without the damaged last line, so that appends stay valid
-    return {r["key"]: result_from_json(r["result"]) for r in records if "key" in r}
+    return {k: result_from_json(r["result"]) for k, r in finished(read_records(out_dir)).items() if "result" in r}
 
 
 @dataclass
@@ -181,11 +193,11 @@ def run_experiment(p: Protocol, out_dir: Path, log: Callable[[str], None] = prin
     resumed = sum(r.key in done for r in planned)
     if resumed:
         log(f"resuming: {resumed} of {len(planned)} runs taken from {out_dir / RUNS_LOG}")
-    log_path = out_dir / RUNS_LOG
 
-    def record(run: PlannedRun, result: RunResult) -> None:
+    def record(run: PlannedRun, result: RunResult) -> None:  # a sweep's record (control.sweep)
         data = {k: v for k, v in result.to_json().items() if k != "gripper_mm"}
-        append_jsonl(log_path, {"key": run.key, "group": run.group, "name": run.name, "result": data})
+        append_record(out_dir, {"key": run.key, "group": run.group, "name": run.name, "seed": result.seed,
+                                "status": "ok", "result": data})  # fmt: skip
 
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
