@@ -22,9 +22,11 @@ from pathlib import Path
 import numpy as np
 import viser
 
+from app.access import DEFAULT_MAX_CLIENTS, Gate, choose_token, guarded_server, open_urls
 from app.assist import SUGGEST_FAILED, SUGGESTED
 from app.cli_settings import keys, parse_sets, set_flag, with_settings_help
 from app.gui import Panel, notify
+from app.operator_control import Control
 from app.scene_view import SceneView
 from app.session import Session, Snapshot
 from sim.files import atomic_write
@@ -52,6 +54,8 @@ class App:
         self._serializer = None
         self._last_frame = time.perf_counter()
         self.panel = Panel(server, session, scene_options, on_heatmap=self._heatmap, on_record=self._record)
+        # one operator drives, other tabs watch; each tab's control line goes under the Device line
+        self.control = Control(server, order=self.panel.scene.order - 0.5)
         self._note_seq = 0
         self._shown: Snapshot | None = None
         self._from = self._to = None
@@ -172,6 +176,7 @@ class App:
         towards the newest, the heatmap switched), status and plots (4 Hz), notifications, recording clock.
         While the session is at rest nothing is pushed."""
         now = time.perf_counter()
+        self.control.tick()
         snap = self.session.snapshot
         if snap is not None:
             view_key = (snap.version, self.view.heatmap)
@@ -236,11 +241,13 @@ def demo_scenario(device: str):
 
 def make_app(scene: str | None = None, *, device: str | None = None, host: str = "127.0.0.1", port: int = 8080,
              record: Path | None = None, scenario: Path | None = None, realtime: bool = True,
-             sets: dict | None = None) -> App:  # fmt: skip
+             sets: dict | None = None, token: str | None = None,
+             max_clients: int = DEFAULT_MAX_CLIENTS) -> App:  # fmt: skip
     """Build the server, the session and the app (not yet running). With ``scenario``, its scene, settings
     and targets (``control.runner.scenario_setup`` / ``scenario_targets``, as ``tissue-mppi run`` has them);
     with neither ``scene`` nor ``scenario``, the paper-scale demo (``demo_scenario``). ``sets``: settings as a
-    scenario file gives them (section -> key -> value: ``--set``), over the scenario's or the defaults."""
+    scenario file gives them (section -> key -> value: ``--set``), over the scenario's or the defaults. ``token``:
+    what every request must carry (``app/access.py``; None: nothing asked); ``max_clients``: open tabs at most."""
     import sim
     from control.runner import loop_settings
     from sim.checks import check_device
@@ -252,6 +259,7 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
         check_device(device)
     if record is not None:
         record = output_path(record, ".viser", "--record")
+    gate = Gate(token, max_clients)  # checks the token and the limit before anything else
     setup = welcome = None
     if scenario is not None or scene is None:
         from control.runner import scenario_setup, select_grasps
@@ -291,12 +299,13 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
             )
     while not _port_free(host, port) and port < 65535:
         port += 1
-    with contextlib.redirect_stdout(io.StringIO()):  # viser's own banner: ``serve`` prints its URL, demo is headless
+    with contextlib.redirect_stdout(io.StringIO()), guarded_server(gate):  # no viser banner: ``serve`` prints the URL
         server = viser.ViserServer(host=host, port=port, verbose=False, label="tissue-mppi")
     name = session.scene.name
     options = sim.SCENE_NAMES if name in sim.SCENE_NAMES else (*sim.SCENE_NAMES, str(scene if isinstance(scene, str)
                                                                                      else name))  # fmt: skip
     app = App(server, session, scene_options=options, record_path=record, welcome=welcome)
+    app.gate = gate
     if record is not None:
         app._record(True)
     return app
@@ -349,12 +358,13 @@ def _add_scenario_targets(session: Session, setup, *, demo: bool) -> tuple[str, 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
-def exposure_warning(host: str) -> str | None:
-    """The warning for a server bound to ``host`` beyond this machine (None for a loopback address)."""
-    if host in LOOPBACK or host.startswith("127."):
+def exposure_warning(host: str, token: str | None = None) -> str | None:
+    """The warning for a server bound to ``host`` beyond this machine with no ``token`` (None for a loopback address,
+    or where a token is asked)."""
+    if host in LOOPBACK or host.startswith("127.") or token is not None:
         return None
-    return (f"warning: --host {host} serves beyond this machine: anyone who can reach it can open the app and "
-            f"drive it (there is no login), and its Record toggle writes files into {Path.cwd()}")  # fmt: skip
+    return (f"warning: --host {host} serves beyond this machine with no token: anyone who can reach it can open the "
+            f"app and drive it (there is no login), and its Record toggle writes files into {Path.cwd()}")  # fmt: skip
 
 
 @with_settings_help(SET_KEYS, "Settings for --set SECTION.KEY=VALUE: the session starts with them (the panel changes "
@@ -369,6 +379,9 @@ def serve(
     record: Path | None = None,
     duration_s: float | None = None,
     fast: bool = False,
+    token: str | None = None,
+    no_token: bool = False,
+    max_clients: int = DEFAULT_MAX_CLIENTS,
 ) -> int:
     """Serve the web app: live tissue, pick targets, drag goals, teleoperate, hand over to MPPI.
 
@@ -385,21 +398,30 @@ def serve(
         fast: start with "As fast as possible" on: the plant steps flat out (default: in real time, one control
             step of plant time per control step of wall time where the controller keeps up; the status line shows
             the real-time factor).
+        token: the token every browser must bring (in the URL printed); default: a random one when --host is beyond
+            this machine, none on 127.0.0.1 (docs/network.md).
+        no_token: beyond this machine, ask no token (anyone who can reach the port can drive the app).
+        max_clients: tabs connected at most; one more gets a page saying the app is full.
     """
     values = parse_sets(sets, SET_KEYS, {"run.device": "use --device"}, "tissue-mppi serve")
-    warning = exposure_warning(host)
+    token = choose_token(host, token, no_token)
+    warning = exposure_warning(host, token)
     if warning:
         print(warning, file=sys.stderr, flush=True)
-    app = make_app(
-        scene, device=device, host=host, port=port, record=record, scenario=scenario, sets=values, realtime=not fast
-    )
+    app = make_app(scene, device=device, host=host, port=port, record=record, scenario=scenario, sets=values,
+                   realtime=not fast, token=token, max_clients=max_clients)  # fmt: skip
     srv, session = app.server, app.session
-    shown_host = "localhost" if host in ("127.0.0.1", "localhost") else host
     is_demo = scene is None and scenario is None
     demo = f" with {DEMO_SCENARIO}'s target and goal (the paper-scale demo)" if is_demo else ""
     print(f"tissue-mppi: scene {session.scene.name}{demo} on device {session.device} "
           f"({'GPU' if session.device.startswith('cuda') else 'CPU'})", flush=True)  # fmt: skip
-    print(f"tissue-mppi: open http://{shown_host}:{srv.get_port()}", flush=True)
+    first, *others = open_urls(host, srv.get_port(), token)
+    loud = "  (NO TOKEN: anyone who can reach this port can drive the app)" if warning else ""
+    print(f"tissue-mppi: open {first}{loud}", flush=True)
+    for url in others:
+        print(f"tissue-mppi: or, on this machine, {url}", flush=True)
+    print(f"tissue-mppi: one tab drives at a time (Take control), the others watch; {max_clients} tabs at most",
+          flush=True)  # fmt: skip
     session.start()
 
     def _terminate(*_):  # SIGTERM ends like Ctrl-C: the recording is still written

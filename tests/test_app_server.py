@@ -202,12 +202,14 @@ def test_a_host_beyond_loopback_gets_a_warning(capsys):
     assert exposure_warning("127.0.0.1") is None and exposure_warning("localhost") is None
     assert exposure_warning("::1") is None
     assert "there is no login" in exposure_warning("192.168.1.5")
+    assert exposure_warning("192.168.1.5", token="a-token-123") is None  # a token is asked: nothing to warn of
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    assert serve(scene="patch", device="cpu", host="0.0.0.0", port=port, duration_s=0.2) == 0
-    err = capsys.readouterr().err
-    assert "warning: --host 0.0.0.0 serves beyond this machine" in err
+    assert serve(scene="patch", device="cpu", host="0.0.0.0", port=port, duration_s=0.2, no_token=True) == 0
+    out = capsys.readouterr()
+    assert "warning: --host 0.0.0.0 serves beyond this machine with no token" in out.err
+    assert "NO TOKEN" in out.out and "?token=" not in out.out
 
 
 def test_panel_widgets_come_from_the_settings_descriptions(app):
