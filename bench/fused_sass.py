@@ -100,7 +100,7 @@ def plan(model, registers: int, rollouts: list[int], caps=(None, 64, 96, 128, 19
     """Print, for each colour cap of the predictor's DSATUR colouring, the colours it takes, the lanes per world
     (the largest colour rounded up to a warp), the worlds resident on 132 SMs, and for each M the critical path
     in colour phases per sweep: waves x colours, waves = ceil(M / resident). A first-order model (it leaves out
-    that a phase takes longer on a fuller SM, as measured on the coarse liver: bench/gpu_notes.md), to choose
+    that a phase takes longer on a fuller SM, as measured on the coarse liver: docs/gpu.md), to choose
     the candidates the GPU call times."""
     from sim.mesh import colour_constraints
 

@@ -5,7 +5,7 @@ triangulation) so that each has its own timeout; each part writes ``runs.json``.
 (patch, patch_plain, sweep_M, liver, liver_plain, triangulation) the first folder that has it wins, so give the
 patch part first (the liver part's ``--repeats 1`` patch runs are then ignored)::
 
-    python -m bench.merge_experiments docs/experiments/cuda_h100 exp/patch exp/liver --device cuda \\
+    python -m bench.merge_experiments bench/results/experiment/h100-da929e8 exp/patch exp/liver --device cuda \\
         --repeats 50 --plain-repeats 5 --rollout-sweep 300 500 700 --sweep-repeats 5 \\
         --machine "NVIDIA H100 80GB HBM3; Python 3.12.3, warp-lang 1.19.0, Linux" --minutes 0.8
 """

@@ -272,7 +272,7 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
         "plant reaches with its strain at most 0.18 and its force at most 6 N (`control/reach.py`).",
         "- Strain: the limit (0.2) applies to the maximum principal strain of the tissue tets at least "
         "`Scene.strain_exclusion_radius` from grasped and clamped nodes: 20 mm on the patch, 40 mm on the liver "
-        "(where its 16 and 10 mm grids agree, `docs/experiments/liver_convergence.md`).",
+        "(where its 16 and 10 mm grids agree, `bench/results/liver_convergence/cpu2-78b9387.md`).",
         f"- Improved MPPI: the plant exceeded its strain limit in {len(over)} of {len(improved)} runs"
         + (f" (worst {worst.peak_strain:.3f} against {worst.strain_limit:g})." if worst is not None else "."),
         "- Wall time counts the closed loop only (plant settling and setup excluded); iteration time includes "

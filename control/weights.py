@@ -1,7 +1,7 @@
 """MPPI importance weights (eq. 13) by one thread block: the M costs split between the lanes.
 
 One thread looping over M costs for each of the adaptive temperature's bisection steps is a chain of
-M x BISECTION_STEPS dependent exponentials (its cost on the GPU: bench/gpu_notes.md); here every step is a
+M x BISECTION_STEPS dependent exponentials (its cost on the GPU: docs/gpu.md); here every step is a
 block reduction (``wp.tile_sum``), so the serial part is the bisection itself.
 Launch: ``wp.launch_tiled(importance_weights, dim=[1], block_dim=B)``; ``_, lane = wp.tid()``.
 """

@@ -64,7 +64,7 @@ def polar_rotation(f: wp.mat33) -> wp.mat33:
     X^-T = cof(X) / det(X): quadratic convergence; 3 fixed steps reach float32 rounding for principal
     stretches in [0.67, 1.5] (true strain +-0.4, twice the tissue's strain limit) and 2e-5 in [0.5, 2]
     (tests/test_solver.py checks both against a float64 SVD; a 4th step would cost instructions for nothing in
-    that range: bench/gpu_notes.md). Its dependent chain is a fraction of ``wp.svd3``'s, which matters
+    that range: docs/gpu.md). Its dependent chain is a fraction of ``wp.svd3``'s, which matters
     because one tet projection is the critical path of every barrier phase on the GPU.
     Nearly flat or inverted elements (det F <= 0.05) take the SVD with proper U, V (R = U V^T, the
     closest rotation), which an iteration on F cannot give.

@@ -243,9 +243,10 @@ class WorldPeaks:
     """
 
     # the default of ``screen``; None: on CUDA only. Off: on the 2-core x86 CPU float64 is as cheap as float32 (the
-    # second pass made the liver's peaks 17-35 % slower), and on an H200 (session 13, bench/results/h200_session13.md)
-    # the screened MPPI iteration at M = 300 took 4.36-4.43 ms on liver-fine against 3.89-3.94 unscreened, 1.63-1.68
-    # on the coarse liver against 1.59-1.64. A benchmark's switch: bench_mppi --peaks-screened
+    # second pass made the liver's peaks 17-35 % slower), and on an H200 (a5269c5,
+    # bench/results/gpu_suite/h200-a5269c5.md) the screened MPPI iteration at M = 300 took 4.36-4.43 ms on liver-fine
+    # against 3.89-3.94 unscreened, 1.63-1.68 on the coarse liver against 1.59-1.64. A benchmark's switch:
+    # bench_mppi --peaks-screened
     SCREEN: bool | None = False
 
     def __init__(self, model, block_dim: int | None = None, screen: bool | None = None) -> None:

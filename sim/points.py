@@ -4,7 +4,7 @@
 from the block's own positions (no launch of their own), the other schedules by ``embed_points`` after the step.
 The MPPI rollout's costs are then one kernel after the horizon (``control.kernels.horizon_cost``) instead of two
 graph nodes per step: the coarse liver's iteration at M = 300 and 128 lanes went from 1.525 to 1.477 ms on an H200
-(session 14, two processes on two leases: bench/results/h200_session14.md). Units: m.
+(a1e89e0 against f5a64d5, two processes on two leases: bench/results/mppi_iteration/h200-f206b5b.md). Units: m.
 """
 
 from __future__ import annotations

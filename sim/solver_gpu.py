@@ -21,7 +21,7 @@ Launch: ``wp.launch_tiled(step_worlds_fused, dim=[W], block_dim=B)``; ``w, lane 
 The per-iteration critical path is the chain of barrier phases (substeps x (1 + iterations x
 (colours + contact)) + 1 per control step: the node phases need no barrier among themselves, since node i
 has one lane in all of them), each about one dependent tet projection per lane: the projections, not the
-barriers, set its length (the measurements are in bench/gpu_notes.md).
+barriers, set its length (the measurements are in docs/gpu.md).
 """
 
 from __future__ import annotations
@@ -477,10 +477,10 @@ def default_block_dim(model, device: str, num_worlds: int | None = None) -> int:
     ``wp.config.enable_cpu_blocks`` (then 8, enough to exercise the barriers).
 
     Why wider than the largest colour: the node phases (predict, contact, velocity) take nodes / lanes rounds, and
-    while one wave holds every world the extra warps cost nothing else. Measured on an H200 (session 14,
-    bench/results/h200_session14.md), MPPI iteration: the coarse liver at M = 300 1.48-1.53 ms at 128 lanes against
-    1.52-1.57 at its 96, the patch 0.72 against 0.81 at its 64; at M = 700 (two waves at 128 lanes) 128 was the
-    slower: 2.96 against 2.16 ms, 1.29 against 0.97."""
+    while one wave holds every world the extra warps cost nothing else. Measured on an H200 (f5a64d5,
+    bench/results/mppi_iteration/h200-f206b5b.md), MPPI iteration: the coarse liver at M = 300 1.48-1.53 ms at 128
+    lanes against 1.52-1.57 at its 96, the patch 0.72 against 0.81 at its 64; at M = 700 (two waves at 128 lanes)
+    128 was the slower: 2.96 against 2.16 ms, 1.29 against 0.97."""
     if wp.get_device(device).is_cpu:
         return 8 if wp.config.enable_cpu_blocks else 1
     largest = int((np.diff(model.tet_colour_offsets) + np.diff(model.attach_colour_offsets)).max(initial=1))
@@ -531,7 +531,7 @@ def choose_colour_cap(plan: dict[int, tuple[int, int]], num_worlds: int) -> int:
 
     The fused step's critical path per sweep is taken as waves x colours (one dependent projection per lane per
     colour; waves = ceil(M / ``resident_worlds`` of the cap's lanes)): a first-order model that leaves out that a
-    phase takes longer on a fuller SM (bench/gpu_notes.md), to be checked by the GPU bench. Ties go to the smaller
+    phase takes longer on a fuller SM (docs/gpu.md), to be checked by the GPU bench. Ties go to the smaller
     cap (fewer idle lanes in the per-node loops)."""
     return min(plan, key=lambda c: (-(-int(num_worlds) // resident_worlds(plan[c][1])) * plan[c][0], c))
 

@@ -1,7 +1,8 @@
-"""Online stiffness identification in the closed loop: the runs behind docs/experiments/identification.md.
+"""Online stiffness identification in the closed loop: the runs behind the identification experiment's report
+(bench/results/identification_experiment/<card>-<commit>/identification.md).
 
-Parts (each writes ``identification_<part>.json`` next to this file; ``report`` turns them into the Markdown
-report and its figures):
+Parts (each writes ``identification_<part>.json`` into ``--out``, default ``results/identification_experiment/``;
+``report`` turns them into the Markdown report and its figures there):
 
 * ``estimates``: patch_1..4 and liver_1..4 from a predictor at 0.4 x and 2.5 x the plant's E, identification on,
   20 iterations while the controller works the task (it keeps holding the goal once there), observations with
@@ -42,7 +43,6 @@ from sim import configure_warp
 from sim.solver import rest_at_state
 from sim.types import Control, make_state
 
-HERE = Path(__file__).resolve().parent
 PATCH = ["patch_1", "patch_2", "patch_3", "patch_4"]
 LIVER = ["liver_1", "liver_2", "liver_3", "liver_4"]
 NOISE = ObservationNoise(position=0.0005, force=0.02)
@@ -343,13 +343,16 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seeds", type=int, default=3, help="patch seeds per target in the protocol")
     ap.add_argument("--quick", action="store_true", help="a dry run with the smallest sizes")
-    ap.add_argument("--out", type=Path, default=HERE, help="folder of the JSON files")
+    ap.add_argument(
+        "--out", type=Path, default=Path("results/identification_experiment"), help="folder of the JSON files"
+    )
     ap.add_argument("--fine", action="store_true", help="the liver scenarios on liver-fine (the CUDA default)")
     ap.add_argument("--scenarios", nargs="+", choices=PATCH + LIVER, help="estimates: only these scenarios")
     a = ap.parse_args()
     global USE_FINE
     USE_FINE = a.fine
     configure_warp()
+    a.out.mkdir(parents=True, exist_ok=True)
     if a.part == "report":
         from identification_report import write_report  # next to this file
 
