@@ -114,6 +114,7 @@ def run_cmd(
     print(f"{status}{breaches(result)}: {message}; final error {[round(e, 2) for e in result.final_error_mm]} mm, "
           f"{result.wall_time_s:.1f} s wall, {result.time_per_iteration_s:.3f} s/iteration (median), "
           f"peak strain {result.peak_strain:.3f} (limit {result.strain_limit:g}), "
+          f"jaw strain {result.peak_jaw_strain:.3f} (limit {result.jaw_strain_limit:g}), "
           f"peak force {result.peak_gripper_force_n:.2f} N (limit {result.force_limit_n:g} N); wrote {out}"
           + (f" and {png}" if png else ""))  # fmt: skip
     return 0 if result.success else 1
@@ -126,6 +127,7 @@ def breaches(result) -> str:
     over = []
     checks = (
         ("strain", result.peak_strain, result.strain_limit, ""),
+        ("jaw strain", result.peak_jaw_strain, result.jaw_strain_limit, ""),
         ("gripper force", result.peak_gripper_force_n, result.force_limit_n, " N"),
     )
     for what, value, limit, unit in checks:

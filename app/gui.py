@@ -32,9 +32,10 @@ CLICK_MODES = ("pick target", "pick grasp point", "camera only")
 COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
 
-def strain_scale_html(limit: float, exclusion_mm: float | None = None) -> str:
+def strain_scale_html(limit: float, jaw_mm: float | None = None) -> str:
     """The heatmap's colour scale: the turbo colours from strain 0 to ``limit`` (saturated above), as HTML; and what
-    greyed means (within ``exclusion_mm`` of a grasp or clamp the limit does not apply)."""
+    greyed means (the tissue a jaw holds, within ``jaw_mm`` of its grasp point, whose mean strain has a limit of its
+    own, and a clamp's first ring of elements)."""
     from app.scene_view import UNMONITORED, strain_colours
 
     stops = strain_colours(np.linspace(0.0, limit, 9), limit)
@@ -45,10 +46,10 @@ def strain_scale_html(limit: float, exclusion_mm: float | None = None) -> str:
         '<div style="display: flex; justify-content: space-between"><span>strain 0</span>'
         f"<span>{limit / 2:g}</span><span>&ge; {limit:g} (limit)</span></div>"
         + (
-            f'<div><span style="color: rgb{tuple(int(c) for c in UNMONITORED)}">&#9632;</span> greyed: within '
-            f"{exclusion_mm:g} mm of a grasp or clamp, where the limit does not apply (next to a point grasp the "
-            "strain of linear tets grows without bound as the mesh is refined)</div>"
-            if exclusion_mm
+            f'<div><span style="color: rgb{tuple(int(c) for c in UNMONITORED)}">&#9632;</span> greyed: the tissue '
+            f"a jaw holds (within {jaw_mm:g} mm of its grasp point: its mean strain, the jaw strain, has a limit of "
+            "its own) and the elements touching a clamp</div>"
+            if jaw_mm
             else ""
         )
         + "</div>"
@@ -116,7 +117,7 @@ class Panel:
             self.heatmap = gui.add_checkbox("Strain heatmap", initial_value=False,
                                             hint="colour the tissue by its maximum principal strain")  # fmt: skip
             self.strain_scale = gui.add_html(strain_scale_html(session.settings.get("task", "strain_limit"),
-                                             session.scene.strain_exclusion_radius * 1e3), visible=False)  # fmt: skip
+                                             session.scene.jaw_radius * 1e3), visible=False)  # fmt: skip
             self.record = gui.add_checkbox("Record", initial_value=False)
         self._plot_key: tuple = ()
         self._status_shown = ""

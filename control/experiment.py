@@ -160,7 +160,8 @@ def result_from_json(d: dict) -> RunResult:
 
 
 _FLOAT_FIELDS = {"wall_time_s", "setup_time_s", "time_per_iteration_s", "peak_strain", "strain_limit",
-                 "peak_gripper_force_n", "force_limit_n", "stiffness_scale", "tolerance_mm"}  # fmt: skip
+                 "peak_gripper_force_n", "force_limit_n", "stiffness_scale", "tolerance_mm", "peak_jaw_strain",
+                 "jaw_strain_limit"}  # fmt: skip
 
 
 def load_runs(out_dir: Path) -> dict[str, RunResult]:

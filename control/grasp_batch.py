@@ -44,6 +44,7 @@ class CopyChunk:
         # one control array for the settle and the servo, so that their steps share one CUDA graph
         self.step = _GraphStep(self.solver, self.st1, self.ctrl1, dt)
         self._peak_strain = wp.zeros((1, C), dtype=float, device=device)
+        self._base_order: np.ndarray | None = None
         self._dt = dt
 
     def _flat(self, grips: np.ndarray) -> np.ndarray:
@@ -63,6 +64,19 @@ class CopyChunk:
         """One control step of ``st1`` with the grippers going to ``grips`` (C_batch, G, 3) m."""
         self.ctrl1.gripper_targets.assign(self._flat(grips))
         self.step()
+
+    def fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each copy now, in the base model's tet order: (c, T) max principal strain of every tet, (c, T) the same on
+        the monitored tets (-1 elsewhere), and (c,) the largest gripper force (N)."""
+        diag = self.meas.compute_diagnostics(self.st1)
+        if self._base_order is None:  # replica tet index of (copy, base tet), once
+            C, T = self.c1 - self.c0, self.rep.T
+            self._base_order = self.rep.tet_index(np.tile(np.arange(T), C), np.repeat(np.arange(C), T))
+        C = self.c1 - self.c0
+        strain = diag.max_strain.numpy()[0][self._base_order].reshape(C, -1).astype(np.float64)
+        safety = diag.safety_strain.numpy()[0][self._base_order].reshape(C, -1).astype(np.float64)
+        f = diag.gripper_force.numpy()[0].reshape(C, self.G, 3)
+        return strain, safety, np.linalg.norm(f, axis=2).max(axis=1).astype(np.float64)
 
     def peaks(self) -> tuple[np.ndarray, np.ndarray]:
         """(c,) peak monitored strain and (c,) largest gripper force (N) of each copy in ``st1``."""

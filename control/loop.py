@@ -65,7 +65,8 @@ class LoopSettings:
 
     mppi: the controller (the effective one: ``MPPIConfig.plain()`` already applied for the plain variant).
     plant: the plant's material and solver. run: iteration limit, device, variant. task: the values of Task's
-    settings (``TASK_SETTINGS``: tolerance, strain_limit, strain_margin, force_limit). weights: the cost.
+    settings (``TASK_SETTINGS``: tolerance, strain_limit, jaw_strain_limit, strain_margin, force_limit). weights: the
+    cost.
     identify: online stiffness identification (``control.identify``; off by default).
     """
 
@@ -150,7 +151,7 @@ class LoopStep:
     converged: bool  # every target within the task's tolerance
     exhausted: bool  # not converged and the iteration limit reached
     finite: bool = True  # False once the plant's state is not finite (a numerical blow-up)
-    stalled: str = ""  # "strain" or "force": not converged, held at that limit without progress (STALL_WINDOW)
+    stalled: str = ""  # "strain", "jaw" or "force": not converged, held at that limit without progress (STALL_WINDOW)
 
     @property
     def done(self) -> bool:
@@ -223,6 +224,8 @@ class ClosedLoop:
         near = ""
         if diag.peak_strain >= STALL_NEAR * self.task.strain_limit:
             near = "strain"
+        elif diag.max_jaw_strain >= STALL_NEAR * self.task.jaw_strain_limit:
+            near = "jaw"
         elif np.isfinite(self.task.force_limit) and diag.max_force >= STALL_NEAR * self.task.force_limit:
             near = "force"
         self._history.append((error, near))

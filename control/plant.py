@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
@@ -32,9 +32,17 @@ class PlantDiagnostics:
     the web app."""
 
     tet_strain: np.ndarray  # (T,) maximum principal true strain ln(sigma_max) of every tet (the heatmap)
-    peak_strain: float  # the largest tet_strain over the monitored tets (Scene.strain_exclusion_radius): the
-    # quantity the strain limit applies to
+    peak_strain: float  # the tissue strain: the largest tet_strain over the monitored tets (every tissue tet outside
+    # the jaws' hold regions, ``Scene.jaw_tets``), the quantity the strain limit applies to
     gripper_force: np.ndarray  # (G, 3) N, force of the tissue on each gripper
+    jaw_strain: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (G,) the volume mean of tet_strain over
+    # each jaw's hold region (the grasped tissue), the quantity the jaw strain limit applies to
+    peak_tet: int = -1  # the tet (model order) of peak_strain
+
+    @property
+    def max_jaw_strain(self) -> float:
+        """The largest jaw strain (0 with no gripper)."""
+        return float(self.jaw_strain.max()) if len(self.jaw_strain) else 0.0
 
     @property
     def max_force(self) -> float:
@@ -105,6 +113,7 @@ class Plant:
             self.settle_steps = self._settle()
         # the initial state (and ``reset``'s) is at rest: the last settling step moved no node by SETTLE_TOLERANCE
         self.settled = bool(settle and self.settle_steps < SETTLE_MAX_STEPS)
+        self._jaw = JawStrain(self.model)
         self._initial = make_state(self.model, 1)
         self._initial.assign(self.state)
         self.time = 0.0
@@ -160,12 +169,32 @@ class Plant:
     def diagnostics(self) -> PlantDiagnostics:
         """What the safety limits apply to, measured on the current state."""
         d = self.solver.compute_diagnostics(self.state)
+        strain = d.max_strain.numpy()[0].astype(np.float64)
+        safety = d.safety_strain.numpy()[0]
+        peak_tet = int(np.argmax(safety))
         return PlantDiagnostics(
-            tet_strain=d.max_strain.numpy()[0].astype(np.float64),
-            peak_strain=float(d.safety_strain.numpy()[0].max()),
+            tet_strain=strain,
+            peak_strain=float(safety[peak_tet]),
             gripper_force=d.gripper_force.numpy()[0, : self.num_grippers].astype(np.float64),
+            jaw_strain=self._jaw(strain),
+            peak_tet=peak_tet,
         )
 
     def is_finite(self) -> bool:
         """False once the simulation produced NaN or inf (a numerical blow-up)."""
         return bool(np.all(np.isfinite(self.state.positions.numpy())))
+
+
+class JawStrain:
+    """Each jaw's strain: the volume mean of the tets' maximum principal strain over its hold region
+    (``Model.tet_jaw_np``; ``Scene.jaw_tets``). The mean over a region of fixed size converges as the mesh is
+    refined where the largest tet strain next to a rigid grasp does not (docs/experiments/jaw_strain.md)."""
+
+    def __init__(self, model) -> None:
+        jaw = model.tet_jaw_np if model.tet_jaw_np is not None else np.full(model.num_tets, -1)
+        vol = np.abs(model.tet_volume.numpy().astype(np.float64))
+        self._groups = [(np.flatnonzero(jaw == g), vol[jaw == g]) for g in range(model.num_grippers)]
+
+    def __call__(self, tet_strain: np.ndarray) -> np.ndarray:
+        """(G,) the jaw strains of a (T,) field of tet strains (0 for a jaw that holds no tet)."""
+        return np.array([float(w @ tet_strain[i] / w.sum()) if len(i) else 0.0 for i, w in self._groups])

@@ -26,10 +26,11 @@ class ReachResult:
     """How one drive toward goals ended. Lengths in m, forces in N."""
 
     reached: bool
-    why: str  # "reached", "strain limit", "force limit", "stalled", "workspace" or "steps"
+    why: str  # "reached", "strain limit", "jaw strain limit", "force limit", "stalled", "workspace" or "steps"
     steps: int
     final_error: np.ndarray  # (P,) m, |y - goal| at the end
     peak_strain: float  # plant, monitored tets, over the drive
+    peak_jaw: float  # plant, the largest jaw strain over the drive
     peak_force: float  # N, largest gripper reaction force over the drive
     gripper_travel: np.ndarray  # (G, 3) m, gripper displacement at the end
     error_history: list[float] = field(default_factory=list)  # (steps,) m, max over targets
@@ -44,6 +45,7 @@ def drive_to(
     tolerance: float = 0.0025,
     strain_limit: float = 0.2,
     force_limit: float = np.inf,
+    jaw_strain_limit: float = np.inf,
     rate_limit: float = 0.0025,
     max_steps: int = 120,
     initial_gain: float = 0.8,
@@ -66,13 +68,14 @@ def drive_to(
     g0 = plant.gripper_positions()
     u = g0.copy()
     y = plant.points(tet, weights)
-    peak_s, peak_f = plant.diagnostics().peak_strain, 0.0
+    d0 = plant.diagnostics()
+    peak_s, peak_j, peak_f = d0.peak_strain, d0.max_jaw_strain, 0.0
     best, since_best, history = np.inf, 0, []
 
     def result(reached: bool, why: str, steps: int) -> ReachResult:
         err = np.linalg.norm(plant.points(tet, weights) - goals, axis=1)
-        return ReachResult(reached, why, steps, err, float(peak_s), float(peak_f), plant.gripper_positions() - g0,
-                           history)  # fmt: skip
+        return ReachResult(reached, why, steps, err, float(peak_s), float(peak_j), float(peak_f),
+                           plant.gripper_positions() - g0, history)  # fmt: skip
 
     for step in range(1, max_steps + 1):
         e = (goals - y).reshape(-1)
@@ -91,11 +94,13 @@ def drive_to(
         y = y_new
         diag = plant.diagnostics()
         s, fmax = diag.peak_strain, diag.max_force
-        peak_s, peak_f = max(peak_s, s), max(peak_f, fmax)
+        peak_s, peak_j, peak_f = max(peak_s, s), max(peak_j, diag.max_jaw_strain), max(peak_f, fmax)
         err = float(np.linalg.norm(y - goals, axis=1).max())
         history.append(err)
         if s > strain_limit:
             return result(False, "strain limit", step)
+        if diag.max_jaw_strain > jaw_strain_limit:
+            return result(False, "jaw strain limit", step)
         if fmax > force_limit:
             return result(False, "force limit", step)
         if err < tolerance:
@@ -103,10 +108,18 @@ def drive_to(
                 plant.step(u)
                 diag = plant.diagnostics()
                 peak_s, peak_f = max(peak_s, diag.peak_strain), max(peak_f, diag.max_force)
+                peak_j = max(peak_j, diag.max_jaw_strain)
             y = plant.points(tet, weights)
             ok = float(np.linalg.norm(y - goals, axis=1).max()) < tolerance
-            if peak_s > strain_limit or peak_f > force_limit:
-                return result(False, "strain limit" if peak_s > strain_limit else "force limit", step)
+            if peak_s > strain_limit or peak_f > force_limit or peak_j > jaw_strain_limit:
+                why = (
+                    "strain limit"
+                    if peak_s > strain_limit
+                    else "force limit"
+                    if peak_f > force_limit
+                    else "jaw strain limit"
+                )
+                return result(False, why, step)
             if ok:
                 return result(True, "reached", step)
         if err < best - 0.0005:
@@ -160,6 +173,7 @@ class ReachProbe:
         self.shadow.state.assign(self.source.state)
         return drive_to(self.shadow, task.point_tet, task.point_weights, task.goals, tolerance=task.tolerance,
                         strain_limit=task.strain_limit, force_limit=task.force_limit, rate_limit=rate_limit,
+                        jaw_strain_limit=task.jaw_strain_limit,
                         max_steps=max_steps, settle_steps=0)  # fmt: skip
 
 

@@ -56,6 +56,8 @@ class RunResult:
     identification: dict = field(default_factory=dict)  # the estimate after each fitted step (identification on)
     grasp: dict = field(default_factory=dict)  # the selected grasp and the best scored sets (point = "auto")
     complete: bool = True  # False: stopped early on request (Ctrl-C), the iterations done so far
+    peak_jaw_strain: float = 0.0  # plant, over the run: the largest jaw strain (the grasped tissue's mean strain)
+    jaw_strain_limit: float = 0.3
 
     def to_json(self) -> dict:
         return {"complete": self.complete, **dataclasses.asdict(self)}
@@ -249,7 +251,7 @@ def run_scenario(
     step = loop.last
     initial = step.errors.copy()
     errors, strains, grips, iter_s = [step.errors], [step.diagnostics.peak_strain], [plant.gripper_positions()], []
-    peak_force = step.diagnostics.max_force
+    peak_force, peak_jaw = step.diagnostics.max_force, step.diagnostics.max_jaw_strain
     message = "targets already within tolerance" if step.converged else ""
     stopped = False
     t0 = time.perf_counter()
@@ -263,6 +265,7 @@ def run_scenario(
         strains.append(step.diagnostics.peak_strain)
         grips.append(plant.gripper_positions())
         peak_force = max(peak_force, step.diagnostics.max_force)
+        peak_jaw = max(peak_jaw, step.diagnostics.max_jaw_strain)
         if progress is not None:
             progress(step.iteration, step.errors, step.iteration_s)
         if should_stop is not None and not step.done and should_stop():
@@ -274,7 +277,8 @@ def run_scenario(
         message = f"every target within {task.tolerance * 1e3:g} mm after {it} iterations"
     elif step.stalled and not message:
         final = np.round(errors[-1] * 1e3, 2).tolist()
-        limit = {"strain": f"strain limit {task.strain_limit:g}", "force": f"force limit {task.force_limit:g} N"}
+        limit = {"strain": f"strain limit {task.strain_limit:g}", "force": f"force limit {task.force_limit:g} N",
+                 "jaw": f"jaw strain limit {task.jaw_strain_limit:g}"}  # fmt: skip
         limit = limit[step.stalled]
         message = (f"stalled: held at the {limit} for {STALL_WINDOW} iterations without progress, errors {final} mm "
                    f"after {it} iterations (the goal is out of reach within the limits)")  # fmt: skip
@@ -295,6 +299,7 @@ def run_scenario(
         device=scenario.device, seed=config.seed, variant=settings.run.variant,
         stiffness_scale=config.stiffness_scale, tolerance_mm=task.tolerance * 1e3, config=cfg,
         identification=_identification(loop.controller), grasp=grasp, complete=not stopped,
+        peak_jaw_strain=float(peak_jaw), jaw_strain_limit=float(task.jaw_strain_limit),
     )  # fmt: skip
 
 

@@ -58,7 +58,11 @@ class Task:
     tolerance: float = setting(0.0025, "(0, 0.1]", unit="m", display="mm", section="run", label="Tolerance",
                                step=0.1, help="success when every target is closer than this to its goal")
     strain_limit: float = setting(0.2, "(0, 5]", section="safety", label="Strain limit",
-                                  help="largest principal true strain allowed in the monitored tissue")
+                                  help="largest principal true strain allowed in the tissue (every tissue tet "
+                                       "outside the jaws' hold regions and the clamps' first ring)")
+    jaw_strain_limit: float = setting(0.3, "(0, 5]", section="safety", label="Jaw strain limit",
+                                      help="largest jaw strain allowed: the mean principal true strain of the "
+                                           "tissue a jaw holds (its contact patch and 10 mm around it)")
     strain_margin: float = setting(0.8, "(0, 1]", help="the strain and force penalties start at this fraction "
                                    "of their limits")
     force_limit: float = setting(5.0, "> 0", unit="N", section="safety", key="force_limit_n", label="Force limit",

@@ -50,6 +50,7 @@ def build_model(
     attachments: Attachments | None = None,
     tet_stiffness_scale: np.ndarray | None = None,
     strain_monitored: np.ndarray | None = None,
+    tet_jaw: np.ndarray | None = None,
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81),
     support_height: float = -np.inf,
     support_friction: float = 0.0,
@@ -65,6 +66,7 @@ def build_model(
         fixed: clamped node indices. grasps: one per gripper. attachments: soft-soft ties.
         tet_stiffness_scale: (T,) factor on E per tet (default 1).
         strain_monitored: (T,) bool, tets the strain safety limit applies to (default all).
+        tet_jaw: (T,) int, the gripper whose hold region (its jaw strain) each tet belongs to, -1 none (default).
         gravity: m/s^2. support_height: z of the support plane (m); -inf for none.
         colouring: how tets and attachments are coloured for the Gauss-Seidel sweep (``sim.mesh.COLOURINGS``);
             it fixes the order of the projections, so models of different colourings differ in rounding-level
@@ -88,6 +90,7 @@ def build_model(
     tets = tets[order]
     scale = scale[order]
     monitored = np.ones(len(tets), bool) if strain_monitored is None else np.asarray(strain_monitored, bool)[order]
+    jaw = np.full(len(tets), -1, int) if tet_jaw is None else np.asarray(tet_jaw, int)[order]
 
     x = nodes[tets]
     dm = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)  # columns
@@ -154,6 +157,7 @@ def build_model(
         rest_positions_np=nodes,
         tets_np=tets,
         tet_strain_monitored_np=monitored,
+        tet_jaw_np=jaw,
         fixed_np=fixed,
         grasp_node_np=grasp_node,
         grasp_gripper_np=grasp_gripper,

@@ -42,10 +42,6 @@ LIVER_LOCAL_TO_SCENE = (0.005146295896559565, -0.0012291144204124443, 0.0)
 
 LIVER_YOUNGS_MODULUS = 5e3  # Pa (shear modulus about 1.8 kPa at nu = 0.45)
 
-# m: the liver's strain limit applies to tissue tets whose centre is at least this far from every grasped and clamped
-# node: the smallest distance at which the 16 and 10 mm grids agree on the peak strain of the same pulls
-# (bench/liver_convergence.py); nearer, the strain follows the jaw's load, which the gripper force limit bounds
-LIVER_STRAIN_EXCLUSION_RADIUS = 0.04
 
 # m: the triangulation scene's anchor (the liver node nearest it is clamped) and its two grasps (on the display
 # surface nearest these points): both grasps on the free anterior side of the right lobe, away from the ligament

@@ -56,16 +56,18 @@ class Scene:
     surface_faces: np.ndarray = field(default=None)  # (S, 3)
     anchor_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (a, 3) m, drawn as anchors
     tissue_nodes: np.ndarray | None = None  # (n,) nodes of the manipulated body (liver, not bed); None: all
-    # m: the strain safety limit applies to tissue tets whose centre is at least this far from every grasped
-    # and clamped node. Next to a point grasp or clamp the strain of linear tets is a singularity that grows
-    # without bound as the mesh is refined; 20 mm from them it is stable under refinement (liver, 18 / 12 mm
-    # grids: 0.445 / 0.448 at the same goal).
-    strain_exclusion_radius: float = 0.02
+    # m: a jaw's hold region is the grasped tissue: the tissue tets with a grasped node or whose centre lies within
+    # grasp_radius + hold_margin of the grasp point (the contact patch and one ring of the fine grid). Its strain is
+    # the jaw strain (a volume mean: next to a rigid grasp the tets' own strain is singular and grows as the mesh is
+    # refined, the mean over a region of fixed size converges); every other tissue tet counts in the tissue strain
+    # (docs/experiments/jaw_strain.md: the liver's 16, 10 and 7 mm grids)
+    hold_margin: float = 0.01
     # Gauss-Seidel colouring of tets and attachments (sim.mesh.COLOURINGS): the order of the projections
     colouring: str = DEFAULT_COLOURING
     # at most this many tets and attachments per colour (None: no cap; the fused GPU solver's lanes per world)
     max_colour_size: int | None = None
     cell: float | None = None  # m: tet grid spacing of a procedural scene (None: a mesh file's)
+    source: object | None = None  # the sim.mesh_spec.MeshSpec a [mesh] scene was built from (None: another scene)
 
     def __post_init__(self) -> None:
         if self.surface_vertices is None:
@@ -117,28 +119,51 @@ class Scene:
             taken |= set(nodes.tolist())
             grasps.append(Grasp(nodes=nodes, position=np.asarray(p, float)))
         m = self.material
-        monitored = self.strain_monitored_tets(np.concatenate([g.nodes for g in grasps] + [self.fixed]))
+        jaw = self.jaw_tets(np.array([g.position for g in grasps]).reshape(-1, 3), [g.nodes for g in grasps])
         return build_model(
             self.mesh.nodes, self.mesh.tets,
             youngs_modulus=m.youngs_modulus, poisson_ratio=m.poisson_ratio, density=m.density,
             damping=m.damping, fixed=self.fixed, grasps=grasps, attachments=self.attachments,
-            tet_stiffness_scale=self.tet_stiffness_scale, strain_monitored=monitored,
+            tet_stiffness_scale=self.tet_stiffness_scale, strain_monitored=self.strain_monitored_tets(jaw), tet_jaw=jaw,
             gravity=self.gravity if gravity else (0.0, 0.0, 0.0),
             support_height=self.support_height, support_friction=self.support_friction, colouring=self.colouring,
             max_colour_size=self.max_colour_size, device=device,
         )  # fmt: skip
 
-    def strain_monitored_tets(self, held_nodes: np.ndarray) -> np.ndarray:
-        """(T,) bool in mesh order: tissue tets at least ``strain_exclusion_radius`` from ``held_nodes``
-        (grasped and clamped); all tissue tets if that leaves none."""
+    @property
+    def jaw_radius(self) -> float:
+        """m: tissue tets whose centre lies this close to a grasp point belong to its jaw's hold region."""
+        return self.grasp_radius + self.hold_margin
+
+    def tissue_tets(self) -> np.ndarray:
+        """(T,) bool in mesh order: the tets of the manipulated body (all of them unless ``tissue_nodes`` is set)."""
         tets = self.mesh.tets
-        tissue = np.ones(len(tets), bool) if self.tissue_nodes is None else np.all(np.isin(tets, self.tissue_nodes), 1)
-        held = self.mesh.nodes[np.unique(np.asarray(held_nodes, int))]
-        if len(held) == 0:
-            return tissue
-        centres = self.mesh.nodes[tets].mean(axis=1)
-        d = np.min(np.linalg.norm(centres[:, None, :] - held[None], axis=-1), axis=1)
-        far = tissue & (d >= self.strain_exclusion_radius)
+        return np.ones(len(tets), bool) if self.tissue_nodes is None else np.all(np.isin(tets, self.tissue_nodes), 1)
+
+    def jaw_tets(self, points: np.ndarray, grasped: list[np.ndarray], centres: np.ndarray | None = None,
+                 tissue: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """(T,) int in mesh order: the gripper whose hold region holds each tet, -1 for none. Gripper g's region:
+        tissue tets with one of its ``grasped[g]`` nodes or with their centre within ``jaw_radius`` of ``points[g]``
+        (G, 3) m; a tet in two regions belongs to the first. ``centres`` (T, 3) m and ``tissue`` (T,) bool may be
+        given to save their computation (grasp selection asks for hundreds of grasp sets)."""
+        tets = self.mesh.tets
+        tissue = self.tissue_tets() if tissue is None else tissue
+        centres = self.mesh.nodes[tets].mean(axis=1) if centres is None else centres
+        out = np.full(len(tets), -1, int)
+        for g, (p, nodes) in enumerate(zip(np.asarray(points, float).reshape(-1, 3), grasped, strict=True)):
+            near = np.sum((centres - p) ** 2, axis=1) < self.jaw_radius**2
+            if len(nodes):
+                near |= np.any(np.isin(tets, np.asarray(nodes, int)), axis=1)
+            out[near & tissue & (out < 0)] = g
+        return out
+
+    def strain_monitored_tets(self, jaw: np.ndarray) -> np.ndarray:
+        """(T,) bool in mesh order: the tets the tissue strain limit applies to, every tissue tet outside the jaws'
+        hold regions (``jaw`` (T,) from ``jaw_tets``) and without a clamped node (a clamp's first ring of
+        elements: its own contact, where a clamp of one node, such as the triangulation's anchor, is a point
+        load); all tissue tets if that leaves none."""
+        tissue = self.tissue_tets()
+        far = tissue & (np.asarray(jaw) < 0) & ~np.any(np.isin(self.mesh.tets, self.fixed), axis=1)
         return far if far.any() else tissue
 
     def embed(self, points: np.ndarray, model: Model) -> tuple[np.ndarray, np.ndarray]:
@@ -289,7 +314,6 @@ def liver_scene(cell: float = dim.LIVER_CELL, name: str = "liver") -> Scene:
         attachments=att,
         anchor_points=corner[None],
         tissue_nodes=liver_nodes,
-        strain_exclusion_radius=dim.LIVER_STRAIN_EXCLUSION_RADIUS,
         cell=cell,
     )
 

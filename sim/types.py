@@ -70,6 +70,8 @@ class Model:
     grasp_offset_np: np.ndarray  # (K, 3) m
     node_mass_np: np.ndarray  # (N,) kg
     density: float  # kg/m^3
+    # (T,) int: the gripper whose hold region (the grasped tissue: its jaw strain) holds each tet, -1 for none
+    tet_jaw_np: np.ndarray | None = None
 
     @property
     def num_materials(self) -> int:

@@ -2,15 +2,21 @@
 
     python -m docs.experiments.make_goals [patch|liver|triangulation]
 
-Patch (unchanged since session 1): the plant's grippers are moved by up to ``travel`` along a direction at 2.5 mm per
+Patch: the plant's grippers are moved by up to ``travel`` along a direction at 2.5 mm per
 step, stopping once its peak strain reaches STRAIN_CAP_PATCH, and each target's displacement is its goal offset.
 
 Liver and triangulation (the paper's scale): targets and goal directions are fixed beforehand by a rule, not searched:
 four surface points at and around the default grasp (under it, 12 mm toward the free anterior edge, 12 mm medial,
 12 mm lateral and up) with four retraction directions (up and toward the diaphragm, each leaning another way). For
-each, the largest goal offset of 40, 37.5, 35, 32.5 or 30 mm (3-D) is taken that the plant reaches by a straight drive
-(``control.reach.drive_to``) with its peak strain at most STRAIN_CAP (below the strain limit, 0.2, so the controller
-keeps a margin) and its gripper force at most FORCE_CAP on the CPU liver, and within the limits on ``liver-fine``.
+each, the largest goal offset of 40, 37.5, ..., 5 mm (3-D) is taken that the plant reaches by a straight drive
+(``control.reach.drive_to``) with its peak tissue strain at most STRAIN_CAP (below the strain limit, 0.2, so the
+controller keeps a margin), its jaw strain under its limit and its gripper force at most FORCE_CAP on the CPU liver,
+and within the limits on ``liver-fine``. The triangulation's two goals are scaled down together (1, 0.95, ...) until
+the drive of both grippers reaches them within the same caps.
+
+The tissue strain counts every tissue tet outside the jaws' hold regions (``Scene.jaw_tets``); at the previous goals
+(30-40 mm, chosen when the strain 40 mm around the grasp was not measured) the tissue next to the jaw reached
+0.32-0.34.
 """
 
 from __future__ import annotations
@@ -26,7 +32,9 @@ STRAIN_CAP_PATCH = 0.15
 STRAIN_CAP = 0.18  # the CPU liver's drive; liver-fine's must stay under the limit itself
 STRAIN_LIMIT = 0.2
 FORCE_CAP = 6.0  # N (limit 8 N)
-MAGNITUDES = (0.04, 0.0375, 0.035, 0.0325, 0.03)  # m
+JAW_LIMIT = 0.3  # the jaw strain limit (Task.jaw_strain_limit)
+MAGNITUDES = tuple(np.arange(0.04, 0.0049, -0.0025))  # m
+SCALES = tuple(np.arange(1.0, 0.19, -0.05))  # the triangulation's goal offsets, scaled together
 
 PATCH = [  # (targets (m), gripper direction, travel m)
     ([(0.040, 0.000, 0.0)], (-1.0, 0.0, 0.0), 0.014),
@@ -53,7 +61,7 @@ def check(scene: Scene, vertices: list[int], offsets: np.ndarray, strain_cap: fl
     plant = Plant(scene)
     tet, w = scene.embed(scene.surface_vertices[vertices], plant.model)
     goals = plant.points(tet, w) + offsets
-    r = drive_to(plant, tet, w, goals, strain_limit=strain_cap, force_limit=FORCE_CAP)
+    r = drive_to(plant, tet, w, goals, strain_limit=strain_cap, force_limit=FORCE_CAP, jaw_strain_limit=JAW_LIMIT)
     return r.reached, r
 
 
@@ -89,13 +97,15 @@ def liver() -> None:
             offset = (d * mag)[None]
             ok, r = check(coarse, [v], offset, STRAIN_CAP)
             if not ok:
-                print(f"  vertex {v} {mag * 1e3:g} mm: {r.why} (strain {r.peak_strain:.3f}, {r.peak_force:.1f} N)")
+                print(f"  vertex {v} {mag * 1e3:g} mm: {r.why} (strain {r.peak_strain:.3f}, jaw {r.peak_jaw:.3f}, "
+                      f"{r.peak_force:.1f} N)")  # fmt: skip
                 continue
             ok_f, rf = check(fine, [v], offset, STRAIN_LIMIT)
             if ok_f:
                 print(f"liver vertex {v} ({np.linalg.norm(coarse.surface_vertices[v] - g) * 1e3:.0f} mm from the "
                       f"grasp): goal_offset_mm = {np.round(offset[0] * 1e3, 1).tolist()} (|.| = {mag * 1e3:g} mm); "
-                      f"drive: liver strain {r.peak_strain:.3f} force {r.peak_force:.2f} N in {r.steps} steps, "
+                      f"drive: liver strain {r.peak_strain:.3f} jaw {r.peak_jaw:.3f} force {r.peak_force:.2f} N in "
+                      f"{r.steps} steps, "
                       f"liver-fine strain {rf.peak_strain:.3f} force {rf.peak_force:.2f} N")  # fmt: skip
                 break
             print(f"  vertex {v} {mag * 1e3:g} mm: liver-fine {rf.why} (strain {rf.peak_strain:.3f})")
@@ -108,10 +118,15 @@ def triangulation() -> None:
         for p in scene.gripper_points:
             d = np.linalg.norm(scene.surface_vertices - p, axis=1)
             vs.append(int(np.where((d > 0.010) & (d < 0.014))[0][0]))
-        ok, r = check(scene, vs, np.array(TRIANGULATION), STRAIN_CAP if name == "triangulation" else STRAIN_LIMIT)
-        print(f"{name} targets {vs}: goal_offset_mm = {np.round(np.array(TRIANGULATION) * 1e3, 1).tolist()} "
-              f"(|.| = {np.round(np.linalg.norm(TRIANGULATION, axis=1) * 1e3, 1).tolist()} mm): reached {ok} "
-              f"({r.why}), strain {r.peak_strain:.3f}, force {r.peak_force:.2f} N")  # fmt: skip
+        for k in SCALES:
+            offsets = k * np.array(TRIANGULATION)
+            ok, r = check(scene, vs, offsets, STRAIN_CAP if name == "triangulation" else STRAIN_LIMIT)
+            print(f"{name} targets {vs}: goal_offset_mm = {np.round(offsets * 1e3, 1).tolist()} "
+                  f"(|.| = {np.round(np.linalg.norm(offsets, axis=1) * 1e3, 1).tolist()} mm): reached {ok} "
+                  f"({r.why}), strain {r.peak_strain:.3f}, jaw {r.peak_jaw:.3f}, "
+                  f"force {r.peak_force:.2f} N")  # fmt: skip
+            if ok:
+                break
 
 
 if __name__ == "__main__":
