@@ -1,4 +1,4 @@
-"""The web app on a GPU (issue 15): mesh updates per second reaching a headless websocket client (target at least 30),
+"""The web app on a GPU: mesh updates per second reaching a headless websocket client (target at least 30),
 controller iterations per second, and resident and GPU memory over minutes of autonomy (flat: under 5 % growth after
 the first minute), in real-time pacing and then as fast as possible.
 

@@ -1,4 +1,4 @@
-"""Mesh frames per second that reach a client of the web app while autonomy runs (issue 5: >= 15).
+"""Mesh frames per second that reach a client of the web app while autonomy runs (target: at least 15).
 
 Runs the real server in this process (``app.serve.make_app``: session thread running MPPI, render
 loop at 20 fps) and connects a plain websocket client (viser protocol, no rendering) that counts

@@ -1,5 +1,5 @@
-"""CPU time of the web app's server process while idle (no target, nothing moving), issue 12: the loop must not
-step the plant when nothing moves.
+"""CPU time of the web app's server process while idle (no target, nothing moving): the loop must not step
+the plant when nothing moves.
 
 Starts ``tissue-mppi serve`` (from ``--src``, default this checkout) in a subprocess, optionally opens one headless
 Chromium tab on it, waits ``--warmup`` seconds (scene build, plant settling, first frames), then reads the

@@ -1,4 +1,4 @@
-"""Time per MPPI iteration in the web app against the same iterations headless (issue 11 item 2: at most 0.4 s at
+"""Time per MPPI iteration in the web app against the same iterations headless (target: at most 0.4 s at
 the CPU defaults, as the status line shows it, with one headless browser tab attached).
 
 Runs the real server in this process (``app.serve.make_app`` on a scenario: the session's loop thread, the render

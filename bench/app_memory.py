@@ -1,4 +1,4 @@
-"""Resident memory of the web app over a long autonomy session (issue 5: < 5 % growth after minute 1).
+"""Resident memory of the web app over a long autonomy session (target: < 5 % growth after minute 1).
 
 Runs the real server in this process (``app.serve.make_app``: viser server, session thread, render
 loop at 20 fps, plots, notifications), with one target whose goal alternates between two positions

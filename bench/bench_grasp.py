@@ -1,7 +1,7 @@
 """Grasp-point selection time (``control.grasp.GraspSelector.select``) on the shipped scenarios.
 
     python -m bench.bench_grasp                                   # CPU defaults (32 candidates), the liver scenarios
-    python -m bench.bench_grasp --device cuda --fine              # GPU defaults (256 candidates), liver-fine
+    python -m bench.bench_grasp --device cuda --fine              # GPU defaults (128 + 32 candidates), liver-fine
     python -m bench.bench_grasp --scenarios patch_1 --candidates 8 --repeats 1   # a dry run
 
 Per scenario: one selection to warm up (Warp loads or compiles its kernel modules; reported apart as

@@ -248,7 +248,7 @@ def bench_mppi_case(scene_name: str, M: int, device: str, schedule: str, reps: i
 
 def predictor_model(scene, device: str):
     """The GPU predictor's model of ``scene`` as ``MPPI`` builds it: with ``rest_at_plant`` (``MPPIConfig.gpu()``'s
-    default) the rest shape is the plant's state, which carries gravity, so the predictor has none (until session 13
+    default) the rest shape is the plant's state, which carries gravity, so the predictor has none (before a5269c5
     the ``sim`` rows and ``fused_breakdown`` stepped the scene with gravity, a longer rollout than MPPI's own)."""
     from control.mppi import MPPIConfig
 
@@ -507,7 +507,7 @@ def main(argv: list[str] | None = None) -> int:
     peaks.add_argument(
         "--peaks-apart",
         action="store_true",
-        help="the rollouts' safety peaks in a launch of their own per step (before session 9's H200 run, the default)",
+        help="the rollouts' safety peaks in a launch of their own per step (the default before f00101c)",
     )
     peaks.add_argument(
         "--peaks-in-step",

@@ -1,32 +1,42 @@
 #!/usr/bin/env bash
-# The wheels bench/gpu_session.sh needs on the GPU machine (no registry there; it has numpy, scipy, PyTorch):
-# newton (the peer benchmark; pure Python, on the kit's warp-lang 1.19.0), the project's pure-Python needs
-# (trimesh, meshio, rich + its needs), scikit-fem (the P1 FEM static reference), pytest (+ its needs) and tyro
-# (+ its needs) for the CUDA experiment. Into .whl/ (git-ignored), 3.3 MB, and newton with scikit-fem into .whl_newton/
-# (4.5 MB; only bench_newton and the FEM reference need them): gpu_main.sh carries ".whl" (with the kit and .whl_app
-# the 64 MiB carry was exceeded in session 9 with them in .whl), gpu_session.sh ".whl" and ".whl_newton".
-# Usage (from the repository root): bash bench/gpu_wheels.sh
+# The wheels bench/gpu_suite.sh needs on a GPU machine that has numpy, scipy and PyTorch but not the project's other
+# packages and no registry (the device tool's machine: ../shared/tools/DEVICE.md). Run here, from the repository
+# root: bash bench/gpu_wheels.sh. Three git-ignored folders, carried separately because of the 64 MiB carry limit:
+#   .whl/         3.3 MB  the project's pure-Python needs (trimesh, meshio, rich, tyro and theirs), pytest, scikit-fem's
+#                         needs for the tests: every step but newton and app
+#   .whl_newton/  4.5 MB  newton 1.8.0 (the peer benchmark, on warp-lang 1.19.0) and scikit-fem (the P1 FEM reference)
+#   .whl_app/     6.2 MB  viser and what it imports that a PyTorch machine may lack: the app step
+# Wheels already there are kept. newton's tests and example assets, zstandard's cffi backend and viser's client
+# sources are stripped (not used there; the built client stays).
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
-mkdir -p .whl
-WHEELS=(newton==1.8.0 trimesh==5.2.5 meshio==5.3.5 rich==14.3.4 markdown-it-py==4.3.0 mdurl==0.1.2 pygments==2.20.0
-        scikit-fem==12.0.2 pytest==9.0.3 pluggy==1.6.0 iniconfig==2.3.0 packaging==26.2 tyro==1.0.17
-        docstring-parser==0.18.0 typeguard==4.7.0 typing-extensions==4.15.0)
-for w in "${WHEELS[@]}"; do
-  name=${w%%==*}
-  (ls .whl/ .whl_newton/ 2>/dev/null || true) | grep -i "^${name//-/_}-${w##*==}-" >/dev/null && continue
-  python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
-    --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
-    -d .whl "$w"
-done
-# newton's own tests and example assets are not needed there: 8.6 -> 4.5 MB (the carry limit is 64 MiB with the kit)
-w=$( (ls .whl/newton-*.whl .whl_newton/newton-*.whl 2>/dev/null || true) | head -n 1)
-if python3 -m zipfile -l "$w" | grep -c "newton/tests/" >/dev/null; then
+download() {  # download FOLDER NAME==VERSION...
+  local dir=$1; shift
+  mkdir -p "$dir"
+  for w in "$@"; do
+    (ls "$dir" 2>/dev/null || true) | grep -qi "^${w%%==*}-${w##*==}-\|^$(tr '-' '_' <<<"${w%%==*}")-${w##*==}-" && continue
+    python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+      --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d "$dir" "$w"
+  done
+}
+strip() {  # strip WHEEL PATTERN...: remove the members matching each pattern from WHEEL
+  local w=$1; shift
+  local tmp
   tmp=$(mktemp -d)
-  python3 -m zipfile -e "$w" "$tmp/x" && rm -rf "$tmp/x/newton/tests" "$tmp/x/newton/examples/assets"
-  (cd "$tmp/x" && python3 -m zipfile -c "$tmp/$(basename "$w")" newton newton-*.dist-info) && mv "$tmp/$(basename "$w")" "$w"
+  python3 -m zipfile -e "$w" "$tmp/x"
+  for p in "$@"; do rm -rf "$tmp"/x/$p; done
+  (cd "$tmp/x" && python3 -m zipfile -c "$tmp/$(basename "$w")" ./*) && mv "$tmp/$(basename "$w")" "$w"
   rm -rf "$tmp"
-fi
-mkdir -p .whl_newton
-mv .whl/newton-*.whl .whl/scikit_fem-*.whl .whl_newton/ 2>/dev/null || true
-ls .whl .whl_newton && du -sh .whl .whl_newton
+}
+download .whl trimesh==5.2.5 meshio==5.3.5 rich==14.3.4 markdown-it-py==4.3.0 mdurl==0.1.2 pygments==2.20.0 \
+  pytest==9.0.3 pluggy==1.6.0 iniconfig==2.3.0 packaging==26.2 tyro==1.0.17 docstring-parser==0.18.0 \
+  typeguard==4.7.0 typing-extensions==4.15.0
+download .whl_newton newton==1.8.0 scikit-fem==12.0.2
+download .whl_app viser==1.1.1 msgspec==0.23.0 zstandard==0.26.0 websockets==16.1.1 imageio==2.38.2 tqdm==4.70.1
+for w in .whl_newton/newton-*.whl; do
+  python3 -m zipfile -l "$w" | grep -q "newton/tests/" && strip "$w" newton/tests newton/examples/assets
+done
+for w in .whl_app/zstandard-*.whl .whl_app/viser-*.whl; do
+  python3 -m zipfile -l "$w" | grep -qE "zstandard/_cffi|viser/client/src/" && strip "$w" "zstandard/_cffi*.so" viser/client/src
+done
+du -sh .whl .whl_newton .whl_app

@@ -108,7 +108,7 @@ def _fma_chains(n: int, b: float, c: float, seed: wp.array(dtype=float), out: wp
 
 def phases_per_iteration(model, horizon: int, substeps: int, iterations: int) -> int:
     """Block-wide barrier phases of the fused schedule per MPPI iteration (its critical path): per substep the
-    node phase and the sweeps' colour (and contact) phases, per step one closing barrier (session 7 and before:
+    node phase and the sweeps' colour (and contact) phases, per step one closing barrier (at da929e8 and before:
     3 per substep, ``horizon x substeps x (3 + iterations x (colours + contact))``)."""
     colours = len(model.tet_colour_offsets) - 1  # a colour's tets and attachments share one phase
     contact = int(np.isfinite(model.support_height))

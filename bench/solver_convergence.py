@@ -6,7 +6,7 @@
 Problem: the ``patch`` scene (600 tets, E 20 kPa, nu 0.45), no gravity, its gripper pulled 0.5 mm along +x
 (small strain, so linear elasticity is the reference). Reference: P1 linear-elastic FEM (scikit-fem) on the
 same nodes and tets with the same Dirichlet nodes (clamped corners, grasped nodes moved by the offset) and
-the frictionless support as a unilateral contact (``tests/fem_reference.py``).
+the frictionless support as a unilateral contact (``bench/fem_reference.py``).
 
 Table 1 (method): relative displacement error || u - u_fem || / || u_fem || after k control steps, for
 Gauss-Seidel (graph-coloured) and Jacobi (averaged, relaxation omega), at the same (dt, substeps, iterations).
