@@ -8,6 +8,7 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+from app.mesh_flags import MeshArg, MeshFlags, given, mesh_scene_from_flags
 from app.units import parse_vector_mm
 
 
@@ -20,13 +21,15 @@ def settle_cmd(
     device: str = "cpu",
     tolerance_mm: float = 1e-4,
     max_steps: int = 4000,
+    mesh_flags: MeshArg = MeshFlags(),  # noqa: B008 (a frozen dataclass: tyro's flags)
 ) -> int:
     """Settle SCENE to static equilibrium with each gripper moved by an offset; write an .npz.
 
     Args:
         out: output .npz (arrays rest, positions, tets, fixed, grasped, grasped_offset; scalars
             youngs_modulus, poisson_ratio, density, gravity); .npz is added when it has no extension.
-        scene: patch, liver, triangulation, or a mesh path (.obj/.stl/.ply/.msh/.vtk/.vtu).
+        scene: patch, liver, triangulation, or a mesh path (.obj/.stl/.ply/.msh/.vtk/.vtu); --mesh FILE with its
+            --unit, --up, ... instead reads any organ mesh (docs/own_organ.md).
         gripper_offset_mm: DX,DY,DZ in mm, once per gripper in order (missing grippers stay put); the moved
             gripper must stay inside the scene's workspace.
         gravity: gravity on (--no-gravity switches it off).
@@ -50,7 +53,7 @@ def settle_cmd(
     from sim.scenes import make_scene
     from sim.settle import settle
 
-    sc = make_scene(scene)
+    sc = mesh_scene_from_flags(mesh_flags) if given(mesh_flags) else make_scene(scene)
     G = len(sc.gripper_points)
     if len(gripper_offset_mm) > G:
         raise SystemExit(f"error: {len(gripper_offset_mm)} gripper offsets given but scene {scene!r} has {G} grippers")

@@ -19,8 +19,10 @@ from control.mppi import MPPIConfig
 from control.plant import Plant, PlantConfig
 from control.scenario import MAX_GRIPPER_DISTANCE, SCHEMA, Scenario, ScenarioError, TargetSpec
 from control.settings import replace_from
+from control.settle_check import check_settled
 from control.task import CostWeights, Task
 from sim.checks import InputError, check_device
+from sim.mesh_scene import build_mesh_scene
 from sim.scenes import Scene, make_scene
 
 
@@ -107,7 +109,7 @@ def scenario_setup(scenario: Scenario) -> ScenarioSetup:
     except InputError as e:
         raise ScenarioError(str(e)) from None
     try:
-        scene = make_scene(scenario.scene)
+        scene = make_scene(scenario.scene) if scenario.mesh is None else build_mesh_scene(scenario.mesh)
     except (ValueError, FileNotFoundError) as e:
         raise ScenarioError(f"scene: {e}") from None
     auto = scenario.auto_grippers
@@ -213,6 +215,7 @@ def build_scenario(scenario: Scenario) -> tuple[Scene, Plant, Task, MPPIConfig]:
         setup, _ = select_grasps(setup)
     plant = setup.settings.make_plant(setup.plant_scene)
     task = setup.settings.make_task(*scenario_targets(setup, plant))
+    check_settled(plant, task)  # a [mesh] scene must start within its limits
     scene = as_known(plant.scene, setup.scene)  # no inclusion
     return scene, plant, task, setup.settings.mppi
 
@@ -245,6 +248,7 @@ def run_scenario(
         setup, grasp = select_grasps(setup)
     plant = settings.make_plant(setup.plant_scene)
     task = settings.make_task(*scenario_targets(setup, plant))
+    check_settled(plant, task)  # a [mesh] scene must start within its limits
     loop = ClosedLoop.from_settings(plant, task, settings, controller=setup.controller(plant))
     config = loop.config
     setup_s = time.perf_counter() - t_setup

@@ -48,8 +48,8 @@ class ScenarioError(ValueError):
 SECTIONS = ("plant", "predictor", "controller", "cost", "safety", "run", "identification", "grasp")
 _ALL = schema(PlantConfig, MPPIConfig, CostWeights, Task, RunConfig, IdentifyConfig, GraspConfig)
 SCHEMA: dict[str, dict[str, Setting]] = {section: _ALL[section] for section in SECTIONS}
-TOP_KEYS = ("scene", "description", *SCHEMA, "grippers", "targets", "inclusion")
-GRIPPER_KEYS = ("point",)
+TOP_KEYS = ("scene", "mesh", "description", *SCHEMA, "grippers", "targets", "inclusion")
+GRIPPER_KEYS = ("point", "point_mm")
 INCLUSION_KEYS = ("center", "radius_mm", "factor")
 TARGET_KEYS = ("point", "vertex", "goal", "goal_offset_mm")
 
@@ -80,6 +80,7 @@ class Scenario:
     description: str = ""
     path: str = ""
     inclusion: dict | None = None  # {"center": (3,) m, "radius": m, "factor": -}: a stiffer region of the plant
+    mesh: object | None = None  # sim.mesh_spec.MeshSpec: the scene is the [mesh] section's (``scene`` is its name)
 
     @property
     def auto_grippers(self) -> list[int]:
@@ -166,7 +167,10 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
     unknown = [k for k in data if k not in TOP_KEYS]
     if unknown:
         raise ScenarioError(f"unknown key {unknown[0]!r} at the top level; allowed: {', '.join(TOP_KEYS)}")
-    scene = data.get("scene", "patch")
+    mesh = _mesh(data, path)
+    if mesh is not None and "scene" in data:
+        raise ScenarioError("give either scene = ... or a [mesh] section, not both")
+    scene = mesh.scene_name if mesh is not None else data.get("scene", "patch")
     if not isinstance(scene, str) or not scene:
         raise ScenarioError(f"scene must be a string (one of {', '.join(SCENE_NAMES)}, or a mesh path), got {scene!r}")
     description = data.get("description", "")
@@ -186,8 +190,13 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
         for key in g:
             if key not in GRIPPER_KEYS:
                 raise ScenarioError(f"unknown key grippers[{i}].{key!r}; allowed: {', '.join(GRIPPER_KEYS)}")
+        if "point_mm" in g:
+            if "point" in g:
+                raise ScenarioError(f"grippers[{i}] needs one of point (m) or point_mm, not both")
+            grippers.append(_vector(g["point_mm"], f"grippers[{i}].point_mm") * 1e-3)
+            continue
         if "point" not in g:
-            raise ScenarioError(f'grippers[{i}] needs point = [x, y, z] (m) or point = "auto"')
+            raise ScenarioError(f'grippers[{i}] needs point = [x, y, z] (m), point_mm = [x, y, z] or point = "auto"')
         if g["point"] == "auto":
             grippers.append(np.full(3, np.nan))
             continue
@@ -221,7 +230,20 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
             if "goal_offset_mm" in t else None,
         ))  # fmt: skip
     return Scenario(scene=scene, grippers=np.array(grippers, float).reshape(-1, 3), targets=targets,
-                    description=description, path=path, inclusion=_inclusion(data), **sections)  # fmt: skip
+                    description=description, path=path, inclusion=_inclusion(data), mesh=mesh,
+                    **sections)  # fmt: skip
+
+
+def _mesh(data: dict, path: str):
+    """The ``[mesh]`` section as a ``sim.mesh_spec.MeshSpec`` (its file relative to the scenario's folder), or None."""
+    if "mesh" not in data:
+        return None
+    from sim.mesh_spec import MeshSpecError, parse_mesh_spec
+
+    try:
+        return parse_mesh_spec(data["mesh"], Path(path).resolve().parent if path else None)
+    except MeshSpecError as e:
+        raise ScenarioError(str(e)) from None
 
 
 def _inclusion(data: dict) -> dict | None:

@@ -25,7 +25,7 @@ def test_shipped_scenarios_parse():
             "triangulation"} <= names  # fmt: skip
     for p in shipped_scenarios():
         sc = load_scenario(p)
-        assert sc.targets and sc.scene in ("patch", "liver", "triangulation")
+        assert sc.targets and (sc.scene in ("patch", "liver", "triangulation") or sc.mesh is not None)
     assert load_scenario("patch_1").path.endswith("patch_1.toml")  # bare name = shipped scenario
 
 
