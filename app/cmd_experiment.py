@@ -46,7 +46,8 @@ def experiment_cmd(
     Args:
         repeats: seeds per patch target (paper: 50).
         device: cpu, cuda or cuda:N.
-        out_dir: where the report goes (docs/experiments holds the committed one: pass it to regenerate that).
+        out_dir: where the report goes (bench/results/experiment/<card>-<commit>/ hold the committed ones: pass one to
+            regenerate it).
         resume: continue an experiment in OUT_DIR: runs already in its runs.jsonl are not run again.
         max_iterations: per patch run.
         plain_repeats: seeds per patch target for plain MPPI (eqs. 11-14); 0 skips.
