@@ -93,7 +93,15 @@ def expand(sweep: Sweep, settings: Mapping[str, Mapping] | None = None) -> list[
             if name in g.vary or (name == "run.seed" and g.seeds is not None):
                 what = f"group {g.name!r} " if g.name else "the sweep "
                 raise SweepError(f"--set {name}: {what}varies it ({'seeds' if name == 'run.seed' else 'vary'})")
-        cases = [tables.setdefault(ref, scenario_tables(ref, sweep.folder)) for ref in g.scenarios]
+        cases = []
+        for i, ref in enumerate(g.scenarios):
+            try:
+                cases.append(
+                    tables[ref] if ref in tables else tables.setdefault(ref, scenario_tables(ref, sweep.folder))
+                )
+            except ScenarioError as e:
+                at = f"groups[{sweep.groups.index(g)}]." if g.name else ""
+                raise SweepError(f"{sweep.path or 'the sweep'}: {at}scenarios[{i}]: {e}") from None
         names = list(g.vary)
         for combo in itertools.product(*(g.vary[n] for n in names)):
             varied: dict[str, dict] = {}
