@@ -154,7 +154,11 @@ def write_tet_mesh(path: Path, nodes: np.ndarray, tets: np.ndarray) -> None:
     meshio.write(path, meshio.Mesh(nodes, [("tetra", tets.astype(np.int64))]), file_format="gmsh22", binary=False)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    argparse.ArgumentParser(prog="python -m sim.geometry", description=__doc__.splitlines()[0] + " Rewrites "
+                            "assets/patch.msh and assets/liver_surface.obj.").parse_args(argv)  # fmt: skip
     write_tet_mesh(ASSET_DIR / "patch.msh", *patch_tet_mesh())
     surf = liver_surface()
     shift = liver_shift(surf)
