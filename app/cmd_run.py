@@ -10,6 +10,7 @@ from typing import Annotated
 import tyro
 
 from app.cli_settings import flag_help, keys, parse_sets, set_flag, with_settings_help
+from app.mesh_flags import MeshArg, MeshFlags, with_mesh_flags
 
 SET_KEYS = keys()  # every scenario key
 
@@ -38,6 +39,7 @@ def run_cmd(
     max_iterations: _shortcut(int, "run", "max_iterations") = None,
     plots: bool = False,
     quiet: bool = False,
+    mesh_flags: MeshArg = MeshFlags(),  # noqa: B008 (a frozen dataclass: tyro's flags)
 ) -> int:
     """Run SCENARIO (a .toml path, or the name of a shipped scenario such as patch_1) until every target
     is within tolerance or max_iterations; write the result as JSON.
@@ -72,6 +74,7 @@ def run_cmd(
         .with_settings(values)
         .with_overrides(device=device, rollouts=rollouts, horizon=horizon, seed=seed, max_iterations=max_iterations)
     )
+    sc = with_mesh_flags(sc, mesh_flags)  # --mesh FILE --unit cm ...: the scenario's [mesh] replaced
     check_device(sc.device, "--device" if device else f"{sc.path or scenario}: run.device")
     max_it = int(sc.run.get("max_iterations", 200))
     columns = [

@@ -28,7 +28,7 @@ PANEL_SETTINGS = (
     ("mppi", "noise_std"), ("mppi", "stiffness_scale"), ("plant", "youngs_modulus"), ("task", "tolerance"),
     ("run", "max_iterations"), ("mppi", "rate_limit"), ("identify", "enabled"),
 )  # fmt: skip
-CLICK_MODES = ("pick target", "pick grasp point", "camera only")
+CLICK_MODES = ("pick target", "pick grasp point", "mark fixed region", "camera only")  # the third: app/scene_edit.py
 COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
 

@@ -76,3 +76,24 @@ def mesh_scene_from_flags(flags: MeshFlags):
     from sim.mesh_spec import parse_mesh_spec
 
     return build_mesh_scene(parse_mesh_spec(mesh_table(flags), Path.cwd()))
+
+
+def with_mesh_flags(scenario, flags: MeshFlags):
+    """``scenario`` with its ``[mesh]`` section replaced by the flags given over it (``run``, ``serve --scenario``);
+    a scenario of a shipped scene takes ``--mesh`` as its scene."""
+    import dataclasses
+
+    from control.scenario import ScenarioError
+    from sim.mesh_spec import MeshSpecError, parse_mesh_spec
+
+    if not given(flags):
+        return scenario
+    base = None
+    if scenario.mesh is not None:
+        base = scenario.mesh.to_toml()
+        base["file"] = str(scenario.mesh.file.resolve())
+    try:
+        spec = parse_mesh_spec(mesh_table(flags, base), Path.cwd())
+    except (MeshSpecError, ValueError) as e:
+        raise ScenarioError(str(e)) from None
+    return dataclasses.replace(scenario, mesh=spec, scene=spec.scene_name)

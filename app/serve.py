@@ -26,7 +26,9 @@ from app.access import DEFAULT_MAX_CLIENTS, Gate, choose_token, guarded_server, 
 from app.assist import SUGGEST_FAILED, SUGGESTED
 from app.cli_settings import keys, parse_sets, set_flag, with_settings_help
 from app.gui import Panel, notify
+from app.mesh_flags import MeshArg, MeshFlags, given
 from app.operator_control import Control
+from app.scene_edit import MARK_FIXED, SceneEditor
 from app.scene_view import SceneView
 from app.session import Session, Snapshot
 from sim.files import atomic_write
@@ -56,6 +58,7 @@ class App:
         self.panel = Panel(server, session, scene_options, on_heatmap=self._heatmap, on_record=self._record)
         # one operator drives, other tabs watch; each tab's control line goes under the Device line
         self.control = Control(server, order=self.panel.scene.order - 0.5)
+        self.scene_edit = SceneEditor(server, session)  # mark fixed regions, Save scenario (app/scene_edit.py)
         self._note_seq = 0
         self._shown: Snapshot | None = None
         self._from = self._to = None
@@ -96,7 +99,9 @@ class App:
         if hit is None:
             return  # a click on empty space does nothing
         vertex, _ = hit
-        if mode == "pick target":
+        if mode == MARK_FIXED:
+            ok, msg = self.scene_edit.mark_fixed(vertex)
+        elif mode == "pick target":
             ok, msg = self.session.add_target_vertex(vertex)
         else:
             ok, msg = self.session.pick_grasp_vertex(vertex)
@@ -242,7 +247,7 @@ def demo_scenario(device: str):
 def make_app(scene: str | None = None, *, device: str | None = None, host: str = "127.0.0.1", port: int = 8080,
              record: Path | None = None, scenario: Path | None = None, realtime: bool = True,
              sets: dict | None = None, token: str | None = None,
-             max_clients: int = DEFAULT_MAX_CLIENTS) -> App:  # fmt: skip
+             max_clients: int = DEFAULT_MAX_CLIENTS, mesh: MeshFlags | None = None) -> App:  # fmt: skip
     """Build the server, the session and the app (not yet running). With ``scenario``, its scene, settings
     and targets (``control.runner.scenario_setup`` / ``scenario_targets``, as ``tissue-mppi run`` has them);
     with neither ``scene`` nor ``scenario``, the paper-scale demo (``demo_scenario``). ``sets``: settings as a
@@ -261,6 +266,11 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
         record = output_path(record, ".viser", "--record")
     gate = Gate(token, max_clients)  # checks the token and the limit before anything else
     setup = welcome = None
+    mesh = mesh if mesh is not None and given(mesh) else None  # --mesh FILE --unit cm --up y ... (docs/own_organ.md)
+    if mesh is not None and scenario is None:
+        from app.mesh_flags import mesh_scene_from_flags
+
+        scene = mesh_scene_from_flags(mesh)
     if scenario is not None or scene is None:
         from control.runner import scenario_setup, select_grasps
         from control.scenario import ScenarioError, load_scenario
@@ -268,6 +278,10 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
         try:
             if scenario is not None:
                 sc = load_scenario(scenario).with_overrides(device=device)
+                if mesh is not None:
+                    from app.mesh_flags import with_mesh_flags
+
+                    sc = with_mesh_flags(sc, mesh)
             else:
                 sc = demo_scenario(device or sim.default_device())
             setup = scenario_setup(sc.with_settings(sets or {}))
@@ -279,7 +293,7 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
             raise SystemExit(f"error: {e}") from None
         scene, settings = setup.scene, setup.settings
     else:
-        if scene not in sim.SCENE_NAMES and not Path(scene).suffix:
+        if isinstance(scene, str) and scene not in sim.SCENE_NAMES and not Path(scene).suffix:
             raise SystemExit(f"error: --scene {scene!r} is not one of {sim.SCENE_NAMES} nor a mesh path "
                              "(.obj/.stl/.ply/.msh/.vtk)")  # fmt: skip
         sets = sets or {}
@@ -288,7 +302,10 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
         session = Session(scene, settings=settings, realtime=realtime, plant_factory=_plant_factory(setup),
                           grasp=setup.grasp if setup is not None else None)  # fmt: skip
     except (ValueError, OSError) as e:
-        raise SystemExit(f"error: cannot load scene {scene!r}: {e}") from None
+        raise SystemExit(f"error: cannot load scene {getattr(scene, 'name', scene)!r}: {e}") from None
+    from control.settle_check import check_session
+
+    check_session(session)  # a scene from a mesh that starts over its limits under gravity is refused, saying where
     if setup is not None:
         welcome = _add_scenario_targets(session, setup, demo=scenario is None)
         if setup.inclusion is not None:
@@ -382,6 +399,7 @@ def serve(
     token: str | None = None,
     no_token: bool = False,
     max_clients: int = DEFAULT_MAX_CLIENTS,
+    mesh_flags: MeshArg = MeshFlags(),  # noqa: B008 (a frozen dataclass: tyro's flags)
 ) -> int:
     """Serve the web app: live tissue, pick targets, drag goals, teleoperate, hand over to MPPI.
 
@@ -390,6 +408,9 @@ def serve(
             (.obj/.stl/.ply/.msh/.vtk), without targets. Default: the paper-scale demo, the default liver of the
             device (liver on the CPU, liver-fine on CUDA) with liver_1's target and goal already set.
         scenario: a scenario TOML (scene, targets, goals, controller settings) to start from.
+        mesh_flags: --mesh FILE --unit cm --up y ...: a user's organ mesh as the scene (with --scenario: its [mesh]
+            file and keys replaced); click mode "mark fixed region" and "Save scenario" edit and save it
+            (docs/own_organ.md).
         device: cpu or cuda (default: cuda when a GPU is present, else cpu).
         host: address to bind (localhost unless you say otherwise).
         port: port to serve on (the next free one is taken if it is busy).
@@ -409,9 +430,9 @@ def serve(
     if warning:
         print(warning, file=sys.stderr, flush=True)
     app = make_app(scene, device=device, host=host, port=port, record=record, scenario=scenario, sets=values,
-                   realtime=not fast, token=token, max_clients=max_clients)  # fmt: skip
+                   realtime=not fast, token=token, max_clients=max_clients, mesh=mesh_flags)  # fmt: skip
     srv, session = app.server, app.session
-    is_demo = scene is None and scenario is None
+    is_demo = scene is None and scenario is None and not given(mesh_flags)
     demo = f" with {DEMO_SCENARIO}'s target and goal (the paper-scale demo)" if is_demo else ""
     print(f"tissue-mppi: scene {session.scene.name}{demo} on device {session.device} "
           f"({'GPU' if session.device.startswith('cuda') else 'CPU'})", flush=True)  # fmt: skip

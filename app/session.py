@@ -228,6 +228,11 @@ class Session:
         resets with the targets and goals kept."""
         return self._regrasp(*self._assist.take(self.scene, c))
 
+    def edit_scene(self, scene: sim.Scene) -> None:
+        """Reset to an edited version of the current scene (``app/scene_edit.py``: a fixed region more or less), the
+        targets and goals at display vertices kept."""
+        self._push(("scene", scene, True))
+
     def _regrasp(self, scene: sim.Scene | None, text: str) -> tuple[bool, str]:
         """Reset to ``scene`` (a new grasp; the targets and goals kept), unless None: refused, ``text`` says why."""
         if scene is not None:

@@ -84,3 +84,17 @@ def check_settled(plant, task) -> None:
     if problems:
         raise ScenarioError(f"scene {scene.name!r} starts over its limits after settling under gravity: "
                             + "; ".join(problems))  # fmt: skip
+
+
+def check_session(session) -> None:
+    """The settle check of the web app's session (its plant settled, the limits of its settings): a ``[mesh]``
+    scene over its limits ends ``serve`` with one line (``SystemExit``) instead of starting."""
+    from types import SimpleNamespace
+
+    from control.loop import TASK_SETTINGS
+
+    limits = SimpleNamespace(**{name: session.settings.get("task", name) for name in TASK_SETTINGS})
+    try:
+        check_settled(session.plant, limits)
+    except ScenarioError as e:
+        raise SystemExit(f"error: {e}") from None
