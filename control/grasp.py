@@ -118,7 +118,7 @@ class GraspConfig:
 
     @classmethod
     def gpu(cls, **kw) -> GraspConfig:
-        """A GPU's budget: 128 + 32 candidates (split among the grippers), the best 8 refined (on an H200, session 14:
+        """A GPU's budget: 128 + 32 candidates (split among the grippers), the best 8 refined (on an H200 at f5a64d5:
         liver_1 and liver_4 on liver-fine in 1.84 and 1.65 s, the same best grasps as with 256 + 64 and 16 refined in
         1.97 and 2.41 s)."""
         return cls(**{"candidates": 128, "local_candidates": 32, "refine": 8, **kw})

@@ -44,7 +44,7 @@ of that observation, added in quadrature to its noise. A position coordinate tha
 difference is no slope. The update is iterated (``gauss_newton_iterations``, ``Identifier.update``).
 
 The hypotheses use the plant's solver settings by default: a truncated XPBD solve behaves like a softer
-material (README, "XPBD bias"), and a fit with the predictor's 2 x 2 substeps would absorb that bias into E.
+material (docs/simulator.md, "XPBD bias"), and a fit with the predictor's 2 x 2 substeps would absorb that bias into E.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Scene dimensions and tissue constants, in one module that imports nothing (SI units: m, Pa, kg/m^3).
 
-Frames (documented in README, "Scenes and frames"):
+Frames (documented in docs/scenes.md):
   * patch: a 10 cm x 10 cm x 3 mm slab, mid-surface z = 0, corners at (+-0.05, +-0.05, 0).
   * liver: about 25 x 15 x 8 cm, longest axis x, bounding box centred on x = y = 0, its flat visceral
     (lower) surface resting on the support plane z = 0. Thick domed right lobe at -x, thin left lobe at
@@ -33,7 +33,7 @@ LIGAMENT_STIFFNESS_SCALE = 2.0  # strip E / liver E (diaphragm and ligament tiss
 LIVER_CLAMP_RADIUS = 0.025  # m: liver nodes this close to the left lobe's tip are clamped (the paper's corner)
 # m: a gripper holds the liver's surface nodes this close to its grasp point: a grasper's 20 x 5 mm jaws closed
 # over the liver's edge with a 10 mm bite, as the 16 mm grid resolves it (2 nodes; 11 on the 10 mm grid). A single
-# node (a 10 x 5 mm contact on either grid) does not lift the lobe: the soft tissue tents around it (README)
+# node (a 10 x 5 mm contact on either grid) does not lift the lobe: the soft tissue tents around it (docs/scenes.md)
 LIVER_GRASP_RADIUS = 0.015
 
 # translation from the liver's local frame (sim.geometry) to the scene frame: centres the display surface's

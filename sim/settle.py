@@ -62,7 +62,7 @@ def settle(
     The solver runs many iterations per substep to bring the fixed point close to the elastic
     equilibrium; it is not exact: a truncated XPBD solve converges to a softer material's equilibrium
     (compliance about alpha + h^2 w |grad C|^2): how far from P1 FEM at which settings is measured by
-    bench/solver_convergence.py (README, "Verification"). More substeps at the same cost come closer, but
+    bench/solver_convergence.py (docs/simulator.md, "Verification"). More substeps at the same cost come closer, but
     their float32 jitter per step can stay above ``tolerance``.
     """
     if youngs_modulus is not None:

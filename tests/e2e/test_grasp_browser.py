@@ -25,7 +25,7 @@ SCREENSHOT_ENV = "TISSUE_MPPI_GRASP_SCREENSHOT"
 
 
 def _start_autonomy(page, waits) -> None:
-    """Press Start autonomy and wait for the run to show (running, or already ended). In session 10's first
+    """Press Start autonomy and wait for the run to show (running, or already ended). In one (b142cda's)
     clean-clone CI run the run never showed within a minute, and what the page said was not kept; it did not happen
     in nine runs of this test here (cold cache, warm, two busy cores beside it). So the page is printed, and the
     button pressed once more, before the test fails."""
