@@ -1,0 +1,377 @@
+"""A soak of the web app on a network (issue 31): hours without drift, one operator, tabs closing and reopening.
+
+Serves the app as a user would (``tissue-mppi serve --host 127.0.0.1 --token ...`` in a subprocess, its output in a
+log; default: the paper-scale liver demo) and drives it from headless Chromium (Playwright): an operator tab that
+takes control and starts autonomy, and ``--observers`` observer tabs in browsers of their own. Every
+``--goal-every-s`` the operator types a new goal into "Goal, absolute (mm)" (one coordinate at a time, round a square
+of side ``--step-mm`` beside the scenario's goal) and presses Start autonomy if the last run has ended; every
+``--reopen-every-s`` it closes its tab and opens a new one in its browser, which gets control back (its browser's
+seat) or takes it. The first goal (the scenario's, ``--lead-in-s`` at most) is the demo's approach.
+
+Recorded: the server's resident memory (/proc/PID/status VmRSS) every ``--sample-s``; every goal's outcome as the app
+reports it on the status line and in its notifications (reached, refused with the reason the app gives, or not
+reached when the next goal came, with the error left); how control came back after each reopen; what every observer
+tab's control line said; tracebacks in the server's log and errors in the pages. A table goes to stdout at the end
+(and ``--out``: JSON).
+
+    python -m bench.app_soak --minutes 30 --out bench/results/app_soak_cpu_30min.json
+    python -m bench.app_soak --minutes 4 --lead-in-s 60                                 # a short check
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
+STATUS = re.compile(r"(autonomy|teleop|idle) · [^\n]*success: (yes|no|-)\n\s*error \(mm\): ([^\n]*)\n[^\n]*\n([^\n]*)")
+GOAL_LABEL = "Goal, absolute"
+# the input elements of the "Goal, absolute (mm)" vector (its label points at the first one, the others follow)
+GOAL_INPUTS = """(label) => {
+  const l = [...document.querySelectorAll('label')].find(x => x.innerText.trim().startsWith(label));
+  if (!l) return null;
+  let box = document.getElementById(l.htmlFor);
+  while (box && box.querySelectorAll('input').length < 3) box = box.parentElement;
+  return box ? [...box.querySelectorAll('input')].slice(0, 3).map(i => i.id || null) : null;
+}"""
+# a notification saying autonomy will not start for this goal (a warning that it "may be out of reach" is only noted:
+# autonomy runs anyway, and its end is the outcome)
+REFUSED = re.compile(r"Cannot start|refus|not reachable", re.I)
+NOTIFICATIONS = """() => [...document.querySelectorAll('.mantine-Notification-root')].map(n => n.innerText.trim())"""
+
+
+def rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def status_of(text: str) -> dict | None:
+    """The status line of a page's text: mode, success, errors (mm), message."""
+    m = STATUS.search(text)
+    if m is None:
+        return None
+    errs = [float(x) for x in m.group(3).split(",") if x.strip() not in ("", "-")]
+    return {"mode": m.group(1), "success": m.group(2), "errors_mm": errs, "message": m.group(4).strip()}
+
+
+class Soak:
+    """The server, the browsers and the record."""
+
+    def __init__(self, args) -> None:
+        self.args = args
+        self.token = secrets.token_urlsafe(24)
+        self.t0 = time.monotonic()
+        self.samples: list[dict] = []
+        self.goals: list[dict] = []
+        self.reopens: list[dict] = []
+        self.observer_lines: list[dict] = []
+        self.page_errors: list[str] = []
+        self.console_errors: dict[str, int] = {}
+        self.notes: list[dict] = []
+        self._seen_notes: set[str] = set()
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    # ------------------------------------------------------------------ server
+    def start_server(self) -> None:
+        a = self.args
+        self.log_path = Path(a.log or tempfile.NamedTemporaryFile(prefix="app_soak_", suffix=".log", delete=False).name)
+        limit_s = a.minutes * 60 + a.lead_in_s + 900  # the server ends by itself if this script dies
+        cmd = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--token", self.token,
+               "--port", str(a.port or free_port()), "--device", a.device, "--duration-s", str(limit_s)]  # fmt: skip
+        if a.scene:
+            cmd += ["--scene", a.scene]
+        if a.scenario:
+            cmd += ["--scenario", a.scenario]
+        self.log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT, text=True,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+        t_end = time.monotonic() + 600
+        while time.monotonic() < t_end:
+            m = re.search(r"open (http://\S+)", self.log_path.read_text())
+            if m:
+                self.url = m.group(1)
+                print(f"[{self.now():6.0f} s] server pid {self.proc.pid}, {self.url}, log {self.log_path}", flush=True)
+                return
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.5)
+        raise SystemExit(f"error: the server did not start:\n{self.log_path.read_text()[-3000:]}")
+
+    def stop_server(self) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+        self.log.close()
+
+    # ------------------------------------------------------------------ pages
+    def open_page(self, context, name: str):
+        page = context.new_page()
+
+        def console(msg) -> None:
+            if msg.type == "error":
+                key = f"{name}: {msg.text[:60]}"
+                self.console_errors[key] = self.console_errors.get(key, 0) + 1
+
+        page.on("pageerror", lambda e: self.page_errors.append(f"[{self.now():.0f} s] {name}: {e}"))
+        page.on("console", console)
+        page.goto(self.url, timeout=300_000)
+        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=300_000)
+        page.wait_for_function("() => /has control/i.test(document.body.innerText)", timeout=300_000)
+        return page
+
+    def take_control(self, page) -> str:
+        """Until this tab has control: "reclaimed" (its browser's seat), or "taken" (Take control once free)."""
+        t_end = time.monotonic() + 300
+        pressed = False
+        while time.monotonic() < t_end:
+            text = page.inner_text("body")
+            if "You have control" in text:
+                return "taken" if pressed else "reclaimed"
+            if "Nobody has control" in text and not pressed:
+                page.get_by_role("button", name="Take control").dispatch_event("click")
+                pressed = True
+            time.sleep(0.25)
+        raise RuntimeError("the operator's tab did not get control within 300 s")
+
+    def goal_inputs(self, page) -> list:
+        ids = page.evaluate(GOAL_INPUTS, GOAL_LABEL)
+        if not ids or None in ids:
+            raise RuntimeError("the 'Goal, absolute (mm)' inputs are not on the page")
+        return [page.locator(f'[id="{i}"]') if i else None for i in ids]
+
+    def read_goal(self, page) -> np.ndarray:
+        return np.array([float(x.input_value()) for x in self.goal_inputs(page)])
+
+    def set_goal(self, page, goal_mm: np.ndarray, current_mm: np.ndarray) -> None:
+        for axis, box in enumerate(self.goal_inputs(page)):
+            if abs(goal_mm[axis] - current_mm[axis]) > 1e-6:
+                box.fill(f"{goal_mm[axis]:.2f}")
+
+    def poll_notes(self, page) -> list[str]:
+        """Notifications now on the operator's page that were not seen before (each kept with its time)."""
+        fresh = []
+        for text in page.evaluate(NOTIFICATIONS):
+            if text not in self._seen_notes:
+                self._seen_notes.add(text)
+                fresh.append(text)
+                self.notes.append({"t_s": round(self.now(), 1), "text": " ".join(text.split())})
+        if len(self._seen_notes) > 200:  # an old one repeated later counts again
+            self._seen_notes.clear()
+        return fresh
+
+    # ------------------------------------------------------------------ one goal
+    def run_goal(self, page, goal_mm: np.ndarray, seconds: float, label: str) -> None:
+        """Set ``goal_mm`` (unless it is already the goal), start autonomy if it is not running, and watch the status
+        line and the notifications for ``seconds``: the goal's outcome as the app reports it."""
+        current = self.read_goal(page)
+        self.set_goal(page, goal_mm, current)
+        t_set = self.now()
+        rec = {"goal": label, "goal_mm": [round(float(x), 2) for x in goal_mm], "t_set_s": round(t_set, 1),
+               "outcome": None, "after_s": None, "reason": "", "notes": []}  # fmt: skip
+        running_seen = pressed = False
+        last = None
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            self.sample_if_due()
+            st = status_of(page.inner_text("body"))
+            for note in self.poll_notes(page):
+                rec["notes"].append(" ".join(note.split()))
+                if rec["outcome"] is None and REFUSED.search(note):  # autonomy did not start, and says why
+                    rec.update(outcome="refused", after_s=round(self.now() - t_set, 1), reason=" ".join(note.split()))
+            if st is not None:
+                last = st
+                if st["mode"] == "autonomy":
+                    running_seen = True
+                elif st["mode"] == "idle" and not pressed and rec["outcome"] is None:
+                    page.get_by_role("button", name="Start autonomy").dispatch_event("click")
+                    pressed = True
+                elif st["mode"] == "idle" and running_seen and rec["outcome"] is None:
+                    ok = st["success"] == "yes"
+                    rec.update(outcome="reached" if ok else "stopped", after_s=round(self.now() - t_set, 1),
+                               reason=st["message"])  # fmt: skip
+            time.sleep(0.4)
+        if rec["outcome"] is None:
+            errs = last["errors_mm"] if last else []
+            rec.update(outcome="not reached", after_s=round(self.now() - t_set, 1),
+                       reason=f"next goal came: mode {last['mode'] if last else '?'}, error {errs} mm")  # fmt: skip
+        self.goals.append(rec)
+        print(f"[{self.now():6.0f} s] goal {label} {rec['goal_mm']} mm: {rec['outcome']} after {rec['after_s']} s "
+              f"({rec['reason'][:110]})", flush=True)  # fmt: skip
+
+    # ------------------------------------------------------------------ samples
+    def sample_if_due(self, force: bool = False) -> None:
+        if not force and self.samples and self.now() - self.samples[-1]["t_s"] < self.args.sample_s:
+            return
+        self.samples.append({"t_s": round(self.now(), 1), "rss_mib": round(rss_mib(self.proc.pid), 1)})
+
+    def check_observers(self, observers) -> None:
+        for i, page in enumerate(observers):
+            text = page.inner_text("body")
+            line = next((x for x in text.splitlines() if "has control" in x), "")
+            self.observer_lines.append({"t_s": round(self.now(), 1), "observer": i + 1, "line": line.strip()})
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> dict:
+        from playwright.sync_api import sync_playwright
+
+        a = self.args
+        self.start_server()
+        pw = sync_playwright().start()
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            op_context = browser.new_context(viewport={"width": 1280, "height": 800})
+            ob_contexts = [browser.new_context(viewport={"width": 640, "height": 480}) for _ in range(a.observers)]
+            op = self.open_page(op_context, "operator")
+            self.reopens.append({"t_s": round(self.now(), 1), "how": self.take_control(op), "reopened": False})
+            observers = [self.open_page(c, f"observer {i + 1}") for i, c in enumerate(ob_contexts)]
+            self.sample_if_due(force=True)
+            g0 = self.read_goal(op)  # the scenario's goal (mm)
+            d = a.step_mm
+            square = [g0 + [d, 0, 0], g0 + [d, 0, d], g0 + [0, 0, d], g0]  # one coordinate changes per move
+            self.run_goal(op, g0, a.lead_in_s, "scenario")
+            t_soak0 = self.now()
+            last_reopen = self.now()
+            k = 0
+            while self.now() - t_soak0 < a.minutes * 60:
+                if self.now() - last_reopen >= a.reopen_every_s:
+                    op.close()
+                    t = self.now()
+                    op = self.open_page(op_context, "operator")
+                    how = self.take_control(op)
+                    self.reopens.append({"t_s": round(t, 1), "how": how, "reopened": True,
+                                         "control_after_s": round(self.now() - t, 1)})  # fmt: skip
+                    print(f"[{self.now():6.0f} s] operator tab reopened: control {how} after "
+                          f"{self.now() - t:.1f} s", flush=True)  # fmt: skip
+                    last_reopen = self.now()
+                    self.check_observers(observers)
+                self.run_goal(op, square[k % 4], a.goal_every_s, f"square {k % 4 + 1}")
+                k += 1
+            self.sample_if_due(force=True)
+            self.check_observers(observers)
+        finally:
+            browser.close()
+            pw.stop()
+            self.stop_server()
+        return self.report()
+
+    # ------------------------------------------------------------------ the record
+    def report(self) -> dict:
+        log = self.log_path.read_text(errors="replace")
+        tracebacks = log.count("Traceback (most recent call last)")
+        exc_lines = [line for line in log.splitlines() if re.match(r"^\w*(Error|Exception)\b", line)]
+        rss = np.array([s["rss_mib"] for s in self.samples])
+        t = np.array([s["t_s"] for s in self.samples])
+        after = rss[t >= t[0] + 60] if len(rss) else rss
+        base = float(after[0]) if len(after) else float("nan")
+        counts: dict[str, int] = {}
+        for g in self.goals:
+            counts[g["outcome"]] = counts.get(g["outcome"], 0) + 1
+        return {
+            "minutes": self.args.minutes,
+            "goal_every_s": self.args.goal_every_s,
+            "reopen_every_s": self.args.reopen_every_s,
+            "observers": self.args.observers,
+            "device": self.args.device,
+            "rss_first_mib": float(rss[0]) if len(rss) else None,
+            "rss_after_1min_mib": base,
+            "rss_last_mib": float(rss[-1]) if len(rss) else None,
+            "rss_max_mib": float(rss.max()) if len(rss) else None,
+            "rss_growth_after_1min_pct": round(100.0 * (float(after.max()) - base) / base, 2) if len(after) else None,
+            "tracebacks_in_log": tracebacks,
+            "exception_lines": exc_lines[:20],
+            "goal_outcomes": counts,
+            "goals": self.goals,
+            "reopens": self.reopens,
+            "observer_lines": self.observer_lines,
+            "notifications": self.notes,
+            "page_errors": self.page_errors,
+            "console_errors": self.console_errors,
+            "samples": self.samples,
+            "log": str(self.log_path),
+            "load_average": os.getloadavg(),
+        }
+
+
+def print_table(r: dict) -> None:
+    print(f"\n## app soak: {r['minutes']:g} min after the lead-in, goal every {r['goal_every_s']:g} s, operator tab "
+          f"reopened every {r['reopen_every_s']:g} s, {r['observers']} observers, device {r['device']}\n")  # fmt: skip
+    print("| resident memory (MiB) | first | after 1 min | last | max | growth after 1 min |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    print(f"| server | {r['rss_first_mib']} | {r['rss_after_1min_mib']} | {r['rss_last_mib']} | {r['rss_max_mib']} | "
+          f"{r['rss_growth_after_1min_pct']} % |\n")  # fmt: skip
+    print(f"tracebacks in the server's log: {r['tracebacks_in_log']}; page errors: {len(r['page_errors'])}; "
+          f"console errors: {sum(r['console_errors'].values())}")  # fmt: skip
+    print(f"goals: {r['goal_outcomes']}")
+    reasons: dict[str, int] = {}
+    for g in r["goals"]:
+        if g["outcome"] != "reached":
+            key = f"{g['outcome']}: {re.sub(r'[0-9.]+', 'N', g['reason'])[:120]}"
+            reasons[key] = reasons.get(key, 0) + 1
+    for key, n in reasons.items():
+        print(f"  {n} x {key}")
+    how: dict[str, int] = {}
+    for x in r["reopens"]:
+        if x["reopened"]:
+            how[x["how"]] = how.get(x["how"], 0) + 1
+    after = [x["control_after_s"] for x in r["reopens"] if x["reopened"]]
+    print(f"operator tab reopened {len(after)} times: control {how}" +
+          (f", back {min(after):.1f}-{max(after):.1f} s after the close" if after else ""))  # fmt: skip
+    lines = {re.sub(r"\d+", "N", x["line"]) for x in r["observer_lines"]}
+    print(f"observers' control line: {sorted(lines)}")
+    print(f"load average at the end: {', '.join(f'{x:.2f}' for x in r['load_average'])}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog="\n".join(__doc__.splitlines()[1:]),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("--minutes", type=float, default=30.0, help="length of the soak after the lead-in")
+    ap.add_argument("--lead-in-s", type=float, default=120.0, help="at most this long for the scenario's own goal")
+    ap.add_argument("--goal-every-s", type=float, default=10.0, help="a new goal this often")
+    ap.add_argument("--reopen-every-s", type=float, default=60.0, help="the operator's tab is closed and reopened")
+    ap.add_argument("--observers", type=int, default=2, help="observer tabs, each in a browser of its own")
+    ap.add_argument("--step-mm", type=float, default=6.0, help="side of the square the goal goes round (mm)")
+    ap.add_argument("--sample-s", type=float, default=10.0, help="resident memory sampled this often")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--scene", default=None, help="a scene instead of the paper-scale demo (needs a target)")
+    ap.add_argument("--scenario", default=None, help="a scenario TOML instead of the demo")
+    ap.add_argument("--port", type=int, default=None)
+    ap.add_argument("--log", default=None, help="the server's log (default: a temporary file)")
+    ap.add_argument("--out", type=Path, default=None, help="JSON of everything recorded")
+    args = ap.parse_args()
+    result = Soak(args).run()
+    print_table(result)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1))
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
