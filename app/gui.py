@@ -77,7 +77,8 @@ class Panel:
         self.session = session
         self._scoring: list = []  # the "scoring candidate grasps..." notifications shown (viser NotificationHandle)
         gui = server.gui
-        gui.configure_theme(control_width="large")
+        # no share button: viser's share link would publish the app through a public relay, past the token
+        gui.configure_theme(control_width="large", show_share_button=False)
         gui.add_markdown(f"**Device:** `{session.device}`")
         current = [o for o in scene_options if Path(o).stem == session.scene.name]
         self.scene = gui.add_dropdown("Scene", options=scene_options,

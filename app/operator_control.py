@@ -35,12 +35,12 @@ RELEASE_AFTER_S = 5.0  # s: a closed operator tab's control waits this long for 
 OBSERVER_REFRESH_S = 2.0  # s: how often observers' tabs get their greyed panel again
 NOTICE_EVERY_S = 5.0  # s: an observer who keeps trying is told at most this often that it only watches
 
-# client -> server messages that change something (the camera, renders and share requests are each tab's own)
+# client -> server messages that change something (the camera and renders are each tab's own)
 INTERACTIONS = (
     msgs.GuiUpdateMessage, msgs.GuiButtonHoldMessage, msgs.GuiFormSubmitMessage, msgs.SceneNodeClickMessage,
     msgs.SceneNodeDragMessage, msgs.ScenePointerMessage, msgs.TransformControlsUpdateMessage,
     msgs.TransformControlsDragStartMessage, msgs.TransformControlsDragEndMessage, msgs.FileTransferStartUpload,
-    msgs.FileTransferPart,
+    msgs.FileTransferPart, msgs.ShareUrlRequest, msgs.ShareUrlDisconnect,
 )  # fmt: skip
 
 

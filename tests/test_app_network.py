@@ -272,14 +272,15 @@ def test_an_observers_edits_clicks_and_drags_change_nothing_and_are_put_back(app
     wait_until(lambda: greyed(b), what="B's panel greyed")
     assert not greyed(a)
 
-    noise, goal = s.settings.mppi.noise_std, s.targets[0].goal.copy()
+    noise, goal, dropped = s.settings.mppi.noise_std, s.targets[0].goal.copy(), app.control.dropped
     b.edit(_noise(app), 0.3)  # B types a noise
     b.drag("/goals/0", goal + [0.01, 0.0, 0.0], "start")
     b.drag("/goals/0", goal + [0.02, 0.0, 0.0], "end")
     b.edit(app.panel.start, True)  # B presses Start autonomy
     b.send("ScenePointerMessage", event_type="click", ray_origin=(0.0, -0.1, 0.1), ray_direction=(0.2, 0.1, -1.0),
            screen_pos=((0.5, 0.5),), modifier=None)  # fmt: skip
-    wait_until(lambda: app.control.dropped >= 5, what="B's five interactions dropped")
+    b.send("ShareUrlRequest")  # B asks for a public share link (none is made: the operator's alone)
+    wait_until(lambda: app.control.dropped >= dropped + 8, what="B's eight interactions dropped")
     wait_until(lambda: b.messages("SetPositionMessage"), what="B's gizmo snapped back")
     snapped = [m for m in b.messages("SetPositionMessage") if m["name"] == "/goals/0"][-1]["position"]
     gizmo = app.server.scene._handle_from_node_name["/goals/0"].position  # where the server has it
@@ -315,10 +316,12 @@ def test_hand_over_and_the_first_interaction_takes_control(app, tabs):
     assert "Nobody has control" in app.control._tabs[ca].line.content
     a.edit(control_button(app, ca), True)  # A: Take control
     wait_until(lambda: app.control.holder(ca), what="A to have control")
+    dropped = app.control.dropped
     b.edit(_noise(app), 0.5)  # B now watches
+    wait_until(lambda: app.control.dropped == dropped + 1, what="B's edit dropped")
     a.edit(_noise(app), 1.2)
     wait_until(lambda: s.settings.mppi.noise_std == pytest.approx(1.2e-3), what="A's edit")
-    assert app.control.dropped >= 1 and _noise(app).value == pytest.approx(1.2)
+    assert _noise(app).value == pytest.approx(1.2)
 
 
 def test_a_closed_operator_tab_frees_control_after_a_timeout_unless_its_browser_comes_back(app, tabs):
