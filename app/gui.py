@@ -77,7 +77,7 @@ class Panel:
         self.session = session
         self._scoring: list = []  # the "scoring candidate grasps..." notifications shown (viser NotificationHandle)
         gui = server.gui
-        # no share button: viser's share link would publish the app through a public relay, past the token
+        # no share button: viser's share link publishes the app through a public relay (on 127.0.0.1: with no token)
         gui.configure_theme(control_width="large", show_share_button=False)
         gui.add_markdown(f"**Device:** `{session.device}`")
         current = [o for o in scene_options if Path(o).stem == session.scene.name]
