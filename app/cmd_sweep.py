@@ -28,6 +28,7 @@ def sweep_cmd(
     workers: int | None = None,
     cpus_per_run: float = 1.0,
     gpus_per_run: float | None = None,
+    first: int | None = None,
     dry_run: bool = False,
     quiet: bool = False,
 ) -> int:
@@ -51,6 +52,7 @@ def sweep_cmd(
             --gpus-per-run for CUDA runs).
         cpus_per_run: CPU cores of a Ray worker (its CPU threads).
         gpus_per_run: share of a GPU a Ray worker of CUDA runs takes (default 1; 0.5: two workers per card).
+        first: only the first FIRST runs of the sweep (to try it; --resume later runs the rest).
         dry_run: list the runs and write nothing.
         quiet: no line per run and no tables in the terminal.
     """
@@ -79,12 +81,16 @@ def sweep_cmd(
 
         import_ray()  # before anything runs: one line with the install command where Ray is missing
     runs = expand(spec, settings)
+    if first is not None:
+        if first < 1:
+            raise SystemExit(f"error: --first {first}: give at least 1")
+        runs = runs[:first]
     devices = sorted({str(r.settings.get("run", {}).get("device") or r.scenario.get("run", {}).get("device", "cpu"))
                       for r in runs})  # fmt: skip
-    if not use_ray:
+    name = Path(spec.path).stem
+    if not use_ray and not dry_run:  # on Ray the workers' machines have the devices, not necessarily this one
         for d in devices:
             check_device(d, "--device" if device else "run.device")
-    name = Path(spec.path).stem
     if dry_run:
         for i, r in enumerate(runs, 1):
             print(f"{i:5d}  {r.label}")
@@ -103,12 +109,13 @@ def sweep_cmd(
     info = {**outcome.engine, "runs_this_call": ran, "call_s": wall, "loop_s": outcome.elapsed_s,
             "runs_per_minute": 60.0 * ran / outcome.elapsed_s if outcome.elapsed_s > 0 else None,
             "load_start": load0, "load_end": os.getloadavg()[0], "commit": code_commit()}  # fmt: skip
-    write_json(out / "engine.json", info, indent=1)
     statuses = [r.get("status", "ok") for r in outcome.records.values()]
     header = _header(spec, name, outcome, info, devices, statuses, load_note(), machine_description(devices[0]),
                      _command(sweep, out_dir, sets, device, use_ray, ray_address, workers, cpus_per_run,
-                              gpus_per_run))  # fmt: skip
+                              gpus_per_run, first))  # fmt: skip
+    t_report = time.perf_counter()
     summary, tables = write_summary(out, runs, outcome.records, spec.varied, header=header)
+    write_json(out / "engine.json", {**info, "report_s": time.perf_counter() - t_report}, indent=1)
     if not quiet:
         print_tables(tables)
     counts = f"{statuses.count('ok')} ok, {statuses.count('error')} raised, {statuses.count('failed')} failed"
@@ -149,7 +156,7 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
 
 
-def _command(sweep, out_dir, sets, device, use_ray, address, workers, cpus, gpus) -> str:
+def _command(sweep, out_dir, sets, device, use_ray, address, workers, cpus, gpus, first) -> str:
     parts = ["tissue-mppi sweep", sweep] + ([f"--out-dir {out_dir}"] if out_dir is not None else [])
     parts += [f"--set {s}" for s in sets] + ([f"--device {device}"] if device else [])
     if use_ray:
@@ -157,4 +164,4 @@ def _command(sweep, out_dir, sets, device, use_ray, address, workers, cpus, gpus
         parts += [f"--workers {workers}"] if workers else []
         parts += [f"--cpus-per-run {cpus:g}"] if cpus != 1.0 else []
         parts += [f"--gpus-per-run {gpus:g}"] if gpus else []
-    return " ".join(parts)
+    return " ".join(parts + ([f"--first {first}"] if first else []))

@@ -39,6 +39,7 @@ TIMING_FIELDS = {
     "record": ("run_s", "worker", "attempts"),
     "result": ("wall_time_s", "setup_time_s", "time_per_iteration_s", "iteration_s"),
     "grasp": ("select_s",),
+    "reach": ("seconds",),
 }
 DONE = ("ok", "error")  # statuses --resume takes; "failed" (the worker died) runs again
 
@@ -197,8 +198,9 @@ def strip_timing(record: dict) -> dict:
     out = {k: v for k, v in record.items() if k not in TIMING_FIELDS["record"]}
     if isinstance(out.get("result"), dict):
         result = {k: v for k, v in out["result"].items() if k not in TIMING_FIELDS["result"]}
-        if isinstance(result.get("grasp"), dict):
-            result["grasp"] = {k: v for k, v in result["grasp"].items() if k not in TIMING_FIELDS["grasp"]}
+        for part in ("grasp", "reach"):  # the grasp selection's and the reach check's own times
+            if isinstance(result.get(part), dict):
+                result[part] = {k: v for k, v in result[part].items() if k not in TIMING_FIELDS[part]}
         out["result"] = result
     return out
 

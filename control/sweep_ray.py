@@ -55,8 +55,10 @@ class SweepWorker:
     def info(self) -> dict:
         import ray
 
+        from control.experiment_report import code_commit
+
         return {"host": socket.gethostname(), "pid": os.getpid(), "gpus": [str(g) for g in ray.get_gpu_ids()],
-                "threads": int(os.environ["TISSUE_MPPI_CPU_THREADS"])}  # fmt: skip
+                "threads": int(os.environ["TISSUE_MPPI_CPU_THREADS"]), "commit": code_commit()}  # fmt: skip
 
     def status(self) -> dict | None:
         return None if self._current is None else dict(self._current)
@@ -107,19 +109,23 @@ class RayEngine:
     def __call__(self, runs: Sequence[SweepRun], on_record: Callable[[dict], None], log: Callable[[str], None]) -> dict:
         ray = import_ray()
         started_here = not ray.is_initialized()
+        init_s = 0.0
         if started_here:
             import logging
 
             t0 = time.perf_counter()
             kw = {} if self.address else {"include_dashboard": False}
             ray.init(address=self.address, log_to_driver=False, logging_level=logging.WARNING, **kw)
-            log(f"Ray: {'joined ' + self.address if self.address else 'started a local Ray'} in "
-                f"{time.perf_counter() - t0:.1f} s")  # fmt: skip
+            init_s = time.perf_counter() - t0
+            log(f"Ray: {'joined ' + self.address if self.address else 'started a local Ray'} in {init_s:.1f} s")
         try:
             return self._run(ray, runs, on_record, log)
         finally:
+            self.info["ray_init_s"] = init_s
             if started_here:
+                t0 = time.perf_counter()
                 ray.shutdown()
+                self.info["ray_shutdown_s"] = time.perf_counter() - t0
 
     def plan(self, ray, runs: Sequence[SweepRun]) -> tuple[int, float, float]:
         """(workers, cpus per worker, gpus per worker) for ``runs`` on this cluster; SweepError where it cannot."""
@@ -162,6 +168,9 @@ class RayEngine:
         slots = [start() for _ in range(n)]
         started, overhead = list(slots), []
         stop = self.stop or StopRequest()
+        from control.experiment_report import code_commit
+
+        driver_commit, warned = code_commit(), set()
         t_begin, done = time.perf_counter(), 0
 
         def dispatch(slot: Slot) -> None:
@@ -209,6 +218,12 @@ class RayEngine:
                             continue
                         if kind == "ready":
                             slot.info, slot.start_s = value, time.perf_counter() - slot.created
+                            if value.get("commit") != driver_commit and value.get("commit") not in warned:
+                                warned.add(value.get("commit"))
+                                log(
+                                    f"warning: a worker on {value.get('host')} runs code of commit "
+                                    f"{value.get('commit')}, this driver {driver_commit}: its runs may differ"
+                                )
                         else:
                             from control.sweep import describe
 

@@ -92,6 +92,8 @@ def test_a_task_suite_expands_to_its_tasks_as_scenario_tables():
 
 
 def test_the_shipped_sweeps_load_and_expand():
+    study = expand(load_sweep("liver_study"))
+    assert len(study) == 200 and {r.group for r in study} == {"configurations", "tasks"}
     protocol = expand(load_sweep("paper_protocol"))
     assert len(protocol) == 40 + 12 + 24 + 4 + 4 + 1  # tissue-mppi experiment's defaults
     grid = load_sweep("patch_mismatch_noise")
@@ -192,7 +194,7 @@ def test_the_command_says_one_line_for_a_bad_file_a_bad_flag_and_missing_ray(tmp
     bad = _toml(tmp_path / "bad.toml", 'scenarios = ["patch_1"]\n[vary]\nrun.max_iterations = [5, -1]\n')
     assert_one_line_error(in_process(capsys, "sweep", bad), "bad.toml: vary.run.max_iterations = -1 is out of range")
     assert_one_line_error(in_process(capsys, "sweep", str(tmp_path / "none.toml")), "does not exist",
-                          "shipped sweeps: paper_protocol, patch_mismatch_noise")  # fmt: skip
+                          "shipped sweeps: ", "paper_protocol, patch_mismatch_noise")  # fmt: skip
     broken = _toml(tmp_path / "broken.toml", "scenarios = [\n")
     assert_one_line_error(in_process(capsys, "sweep", broken), "not valid TOML")
     good = _toml(tmp_path / "good.toml", 'scenarios = ["patch_1"]\n')
