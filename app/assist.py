@@ -32,13 +32,14 @@ def suggest_grasps(plant: Plant, task: Task, settings: LoopSettings, identifier:
                    nominal: sim.Scene | None = None) -> tuple[GraspView, str]:  # fmt: skip
     """Score candidate grasps for ``task`` from the plant's current state; the ranked view and a line for the user.
     ``config``: the selector's settings (default: the device's); its E is the identified one when ``identifier``
-    has one, else ``config.youngs_modulus`` if set, else the predictor's prior. ``nominal``: the scene as the
+    has one, else ``config.youngs_modulus`` if set, else the tissue's (the scene's material, as the plant states
+    it: the predictor's ``stiffness_scale`` is MPPI's model mismatch, not the planner's). ``nominal``: the scene as the
     controller knows it (``control.identify.as_known``: a plant-only inclusion stays hidden; default the plant's).
     Raises ValueError where no grasp is reachable."""
     mppi = settings.mppi
     config = config or GraspConfig.for_device(plant.device)
     scene = plant.scene if nominal is None else as_known(plant.scene, nominal)
-    E = config.youngs_modulus or mppi.stiffness_scale * scene.material.youngs_modulus
+    E = config.youngs_modulus or scene.material.youngs_modulus  # the tissue's, as stated (not MPPI's mismatch)
     if identifier is not None and identifier.updates:
         E = identifier.youngs_modulus
     config = dataclasses.replace(config, youngs_modulus=E)

@@ -21,6 +21,7 @@ COMMANDS = {
     "run": "app.cmd_run:run_cmd",
     "experiment": "app.cmd_experiment:experiment_cmd",
     "sweep": "app.cmd_sweep:sweep_cmd",
+    "tasks": "app.cmd_tasks:tasks_cmd",
     "demo": "app.demo:demo_cmd",
     "bench": "app.cmd_bench:bench_cmd",
 }

@@ -99,7 +99,8 @@ def run_cmd(
                 print(f"{name}: iteration {it}/{max_it}, error {err.max() * 1e3:.2f} mm, {dt:.3f} s", flush=True)
 
         try:  # the first Ctrl-C ends the run after its current iteration (complete: false), a second at once
-            result = run_scenario(sc, progress=progress, should_stop=lambda: stop.requested)
+            result = run_scenario(sc, progress=progress, should_stop=lambda: stop.requested,
+                                  notify=None if quiet else lambda line: bar.console.print(f"{name}: {line}"))
         except KeyboardInterrupt:
             bar.stop()
             return _interrupted(out, sc, done, time.perf_counter() - t0)
@@ -112,6 +113,9 @@ def run_cmd(
         from control.plots import plot_run
 
         plot_run(result, png)
+    if result.refused:
+        print(f"NOT run: {result.message}; wrote {out}")
+        return 1
     status = "converged" if result.success else "NOT converged"
     message = result.message.removeprefix("not converged: ")
     print(f"{status}{breaches(result)}: {message}; final error {[round(e, 2) for e in result.final_error_mm]} mm, "

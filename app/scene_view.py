@@ -22,7 +22,10 @@ from control.task import target_label
 
 TISSUE = (178, 62, 62)
 TARGET = (40, 190, 60)
-GOAL = (225, 30, 30)
+GOAL = (235, 150, 30)  # a goal whose reach is not known yet (amber)
+GOAL_IN = (20, 200, 120)  # inside its target's reachable region (green)
+GOAL_OUT = (225, 30, 30)  # outside it (red)
+GOAL_MARKS = {"in": GOAL_IN, "out": GOAL_OUT}
 CLAMP = (90, 90, 90)
 GRIPPER = (40, 110, 230)
 TRIANGLE = (250, 190, 20)
@@ -94,6 +97,8 @@ class SceneView:
         self.scene_version = -1
         self._handles: dict[str, object] = {}
         self._target_nodes: list = []
+        self._goal_markers: list = []  # (K,) the goals' spheres, coloured by ``Snapshot.goal_marks``
+        self._marks: tuple = ()
         self._target_key: tuple = ()
         self._dragging: set[int] = set()
         self._goal_dragging: set[int] = set()
@@ -114,7 +119,7 @@ class SceneView:
             except Exception:
                 pass
         self._handles.clear()
-        self._target_nodes = []
+        self._target_nodes, self._goal_markers, self._marks = [], [], ()
         self._target_key = ()
         self._clear_grasps()
 
@@ -220,7 +225,7 @@ class SceneView:
         for pair in self._target_nodes:
             for n in pair:
                 n.remove()
-        self._target_nodes = []
+        self._target_nodes, self._goal_markers, self._marks = [], [], ()
         api = self.server.scene
         planar = self.session.scene.planar
         for k in range(len(snap.targets)):
@@ -234,10 +239,11 @@ class SceneView:
                 active_axes=(True, True, not planar), position=tuple(snap.goals[k]), depth_test=False,
             )  # fmt: skip
             # translucent: the green target stays visible inside its goal while they coincide
-            api.add_icosphere(f"/goals/{k}/marker", radius=1.6 * self.marker_radius, color=GOAL, opacity=0.35,
-                              cast_shadow=False, receive_shadow=False)  # fmt: skip
+            marker = api.add_icosphere(f"/goals/{k}/marker", radius=1.6 * self.marker_radius, color=GOAL,
+                                       opacity=0.35, cast_shadow=False, receive_shadow=False)  # fmt: skip
             self._bind_goal(gizmo, k)
             self._target_nodes.append((dot, gizmo))
+            self._goal_markers.append(marker)
         self._target_key = snap.target_vertices + (len(snap.targets),)
 
     # ------------------------------------------------------------------ per frame
@@ -306,6 +312,10 @@ class SceneView:
             dot.position = tuple(snap.targets[k])
             if k not in self._goal_dragging:
                 gizmo.position = tuple(snap.goals[k])
+        if snap.goal_marks != self._marks and len(snap.goal_marks) == len(self._goal_markers):
+            for marker, mark in zip(self._goal_markers, snap.goal_marks, strict=True):
+                marker.color = GOAL_MARKS.get(mark, GOAL)
+            self._marks = snap.goal_marks
         K = len(snap.targets)
         links = h["links"]
         if K:

@@ -31,6 +31,7 @@ import numpy as np
 
 import sim
 from app import assist
+from app.reach_view import ReachAdvisor
 from app.session_autonomy import Autonomy
 from app.session_publish import Publisher
 from app.session_types import Snapshot, Target, clamp_to_workspace
@@ -67,8 +68,9 @@ class Session:
         realtime: the thread paces the plant to wall-clock time: one control step (``dt`` s of plant time) per ``dt``
             of wall time at most, in every mode (autonomy too: the control rate is then 1 / dt, or less where an
             iteration takes longer). False: as fast as possible (``set_realtime``); tests step as fast as they like.
-        check_reach: before autonomy starts, drive a shadow of the plant toward the goals and warn if a limit
-            stops it (``control.reach.ReachProbe``; a plant that is not a ``control.Plant`` is not checked).
+        check_reach: each target's reachable region for its goal marker, and before autonomy starts the reach
+            check (``app/reach_view.py``): a goal out of reach is refused with the reason, and grasps are suggested
+            (a plant that is not a ``control.Plant`` is not checked).
         grasp: "Suggest grasp"'s selector settings (default: the device's, ``GraspConfig.for_device``).
 
     The controller (and "Suggest grasp") knows the tissue as ``scene`` is, with the plant's material: a plant
@@ -94,7 +96,8 @@ class Session:
         self.plant_factory = plant_factory or default_plant
         self._realtime = bool(realtime)
         self._last_snapshot = -np.inf  # perf_counter of the last snapshot built
-        self._auto = Autonomy(controller_factory, check_reach)
+        self._auto = Autonomy(controller_factory)
+        self._reach = ReachAdvisor(grasp, enabled=check_reach)
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
@@ -157,8 +160,9 @@ class Session:
             self._auto.stale = True
             self._changed()
             name = target_label(len(self._targets) - 1)
-            self._message = (f"{name} at vertex {vertex}. Its goal (the red sphere) starts on it: drag the red "
-                             "gizmo, or type the goal in 'Goal, absolute (mm)', then Start autonomy")  # fmt: skip
+            self._message = (f"{name} at vertex {vertex}. Its goal (the sphere on it) starts there: drag its gizmo, "
+                             "or type the goal in 'Goal, absolute (mm)', then Start autonomy. The sphere turns green "
+                             "where the goal is in reach of the grasp, red where it is not")  # fmt: skip
             return True, self._message
 
     def add_target(self, tet: int, weights: np.ndarray, rest: np.ndarray, goal: np.ndarray,
@@ -365,6 +369,7 @@ class Session:
                 cmd = self._hand_step()
             else:
                 cmd = None
+                self._reach_regions()
             if cmd is not None and not self.plant.is_finite():
                 self._blow_up("the plant's state is not finite")
             elif cmd is not None or self._dirty or self.snapshot is None:
@@ -407,6 +412,7 @@ class Session:
             self._autonomy_fresh = True
             self._iter_ms = 0.0
             self._assist.forget_grasps()  # suggestions were for the old grasp
+            self._reach.forget()
             self._dirty = True
 
     def _apply_requests(self) -> None:
@@ -422,6 +428,7 @@ class Session:
                     self._message = "scene reset"
                     self._pub.reset()
                     self._auto.stale = True
+                    self._reach.forget()
             elif req[0] == "scene":
                 self._load_scene(req[1], keep_targets=req[2])
             elif req[0] == "suggest":
@@ -444,9 +451,12 @@ class Session:
         with self._lock:
             targets = list(self._targets)
         fresh, self._autonomy_fresh = self._autonomy_fresh, False
-        if fresh:  # a hand-over: the plots' clock starts again, and goals out of reach are said now
+        if fresh:  # a hand-over: the plots' clock starts again, and a goal out of reach is refused now
             self._pub.timeline.restart()
-        r = self._auto.advance(self.plant, targets, self.settings, fresh=fresh, warn=self._warn_out_of_reach)
+            if not self._reach_ok(targets):
+                return None
+        self._reach.forget()  # the tissue moves: the regions were for where it was
+        r = self._auto.advance(self.plant, targets, self.settings, fresh=fresh)
         if r.stepped:
             self._step_diagnostics = r.step.diagnostics
             self.plant_steps += 1
@@ -463,9 +473,31 @@ class Session:
                 self._dirty = True
         return r.step.command if r.stepped else None
 
-    def _warn_out_of_reach(self, warning: str) -> None:
+    def _reach_ok(self, targets: list[Target]) -> bool:
+        """The reach check before autonomy (``ReachAdvisor.check``); a goal out of reach is refused, with the reason,
+        and grasps are suggested for the targets and goals (loop thread)."""
+        verdict = self._reach.check(self.plant, self.scene, targets, self.settings)
+        if verdict is None or verdict.reachable:
+            return True
+        text = (f"Goal out of reach: {verdict.message().removeprefix('out of reach with this grasp: ')}. Autonomy "
+                "did not start. Suggesting grasps for these goals: take one (click a sphere, or Use best grasp), "
+                "then Start autonomy.")  # fmt: skip
         with self._lock:
-            self._note("Goal may be out of reach", warning, "warning")
+            self._mode, self._success, self._message = "idle", False, text
+            self._note("Goal out of reach", text, "warning")
+            self._dirty = True
+        self._suggest_grasps()
+        return False
+
+    def _reach_regions(self) -> None:
+        """While the tissue rests: the reachable region of the next target that has none (``ReachAdvisor``)."""
+        with self._lock:
+            targets = list(self._targets)
+        if self._reach.pending(targets) is None:
+            return
+        self._reach.compute(self.plant, self.scene, targets, self.settings)
+        with self._lock:
+            self._dirty = True
 
     def _hand_step(self) -> np.ndarray:
         """Idle / teleop: each gripper moves toward its hand-set goal at the rate limit."""
@@ -501,7 +533,7 @@ class Session:
             realtime=self._realtime,
             stiffness=self._assist.stiffness(self._auto.identify.identifier, self.plant, self._pub.timeline.time,
                                              self.settings.identify.enabled),
-            grasps=self._assist.grasps,
+            grasps=self._assist.grasps, goal_marks=self._reach.marks(targets),
         )  # fmt: skip
         with self._lock:
             self.snapshot = snap

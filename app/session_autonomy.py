@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import time
 import traceback
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,10 +18,6 @@ from app.session_types import Target
 from control.identify_loop import IdentifyingFactory
 from control.loop import STALL_WINDOW, ClosedLoop, ControllerFactory, LoopSettings, LoopStep
 from control.plant import Plant
-from control.reach import ReachProbe, describe_reach
-
-# what stops a probe that means the goal is out of reach (not "steps": the probe only ran out of its budget)
-OUT_OF_REACH = ("strain limit", "force limit", "stalled", "workspace")
 
 
 @dataclass(frozen=True)
@@ -45,7 +40,7 @@ def outcome(step: LoopStep, loop: ClosedLoop) -> Outcome | None:
         msg = f"converged: all targets within {tol:g} mm after {step.iteration} iterations"
         return Outcome(True, msg, "Autonomy finished", "success")
     if step.stalled:
-        limit = "strain" if step.stalled == "strain" else "gripper force"
+        limit = {"strain": "tissue strain", "jaw": "jaw strain"}.get(step.stalled, "gripper force")
         msg = (f"stopped: held at the {limit} limit without progress for {STALL_WINDOW} iterations, error {errs} mm: "
                "the goal is out of reach")  # fmt: skip
         return Outcome(False, msg, "Goal out of reach", "warning")
@@ -64,24 +59,20 @@ class Advance:
 
 
 class Autonomy:
-    """The session's closed loop and reach probe.
+    """The session's closed loop.
 
     Args:
         controller_factory: the closed loop's controller (None: MPPI, with online identification when the settings
             ask for it: ``control.identify_loop.IdentifyingFactory``).
-        check_reach: before a run, drive a shadow of the plant toward the goals (``control.reach.ReachProbe``; a
-            plant that is not a ``control.Plant`` is not checked).
     """
 
-    def __init__(self, controller_factory: ControllerFactory | None, check_reach: bool = True) -> None:
+    def __init__(self, controller_factory: ControllerFactory | None) -> None:
         self.controller_factory = controller_factory
         # the default controller: MPPI, identifying the stiffness while ``settings.identify.enabled``; its
         # identifier (and estimate) outlives the loop's rebuilds
         self.identify = IdentifyingFactory()
-        self.check_reach = check_reach
         self.loop: ClosedLoop | None = None
         self.stale = True  # the settings or the targets changed: rebuild the loop before its next step
-        self._probe: ReachProbe | None = None
 
     def forget(self) -> None:
         """Drop the loop (a new scene, a controller error or a blow-up): the next run builds a new one."""
@@ -102,31 +93,13 @@ class Autonomy:
             self.loop.restart()
         return self.loop
 
-    def reach_warning(self, plant: Plant, loop: ClosedLoop, rate_limit: float) -> str | None:
-        """Drive a shadow of the plant straight toward the loop's goals; if a limit stops it first, the warning to
-        show now (rather than after the loop has run into that limit); else None."""
-        if not self.check_reach or not isinstance(plant, Plant):
-            return None
-        if self._probe is None or self._probe.source is not plant:
-            self._probe = ReachProbe(plant)
-        start_mm = loop.task.errors(plant.points(loop.task.point_tet, loop.task.point_weights)) * 1e3
-        r = self._probe.check(loop.task, rate_limit=rate_limit)
-        if r.reached or r.why not in OUT_OF_REACH:
-            return None
-        return (describe_reach(r, start_mm).capitalize() + ". Autonomy runs anyway and stops if it is held at a limit "
-                "without progress.")  # fmt: skip
-
-    def advance(self, plant: Plant, targets: list[Target], settings: LoopSettings, *, fresh: bool,
-                warn: Callable[[str], None]) -> Advance:  # fmt: skip
+    def advance(self, plant: Plant, targets: list[Target], settings: LoopSettings, *, fresh: bool) -> Advance:
         """One ``ClosedLoop.step`` toward the targets' goals (retargets on the fly; ``fresh``: a hand-over, the loop
-        restarts from the plant's state and the reach check's warning, if any, goes to ``warn`` before the step).
+        restarts from the plant's state).
         A controller failure ends the run (the loop is dropped; the plant is not reset), not the server."""
         try:
             loop = self.loop_for(plant, targets, settings, fresh=fresh)
             loop.set_goals(np.stack([t.goal for t in targets]))
-            warning = self.reach_warning(plant, loop, settings.mppi.rate_limit) if fresh else None
-            if warning:
-                warn(warning)
             t0 = time.perf_counter()
             before = loop.iteration
             step = loop.last if loop.last.done else loop.step()

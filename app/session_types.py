@@ -95,3 +95,4 @@ class Snapshot:
     settings: LoopSettings
     stiffness: StiffnessView | None = None  # the identified stiffness (identification on)
     grasps: GraspView | None = None  # the last "Suggest grasp" (until a grasp is taken or the scene changes)
+    goal_marks: tuple = ()  # (K,) "in" / "out": the goal inside / outside its target's reachable region; "": unknown

@@ -102,7 +102,8 @@ class GraspConfig:
                                  "on their grasp first (off: the plant's state as their rest shape and no gravity, "
                                  "as MPPI's rollouts: a lobe lifted against its weight then looks gentler than it is)")
     youngs_modulus: float | None = setting(None, "> 0", kind=float, optional=True, unit="Pa", section="grasp",
-                                           help="the copies' E (None: the scene's); give the controller's estimate")
+                                           help="the copies' E (None: the tissue's as the scenario states it; the "
+                                                "app gives the identified one while identification runs)")
     max_copies: int = setting(512, "[1, 100000]", section="grasp", help="copies per batch (a memory bound)")
     second_gripper: bool = setting(True, section="grasp",
                                    help="with one gripper: where no grasp is predicted to reach the goal, also score "

@@ -49,6 +49,9 @@ class RunConfig:
                           help="the Warp device of the plant and the controller")
     variant: str = setting("improved", choices=VARIANTS, section="controller",
                            help="improved: the default MPPI; plain: eqs. (11)-(14) exactly (MPPIConfig.plain)")
+    check_reach: bool = setting(True, section="run",
+                                help="before autonomy, check that the grasp reaches the goals within the limits "
+                                     "(control.reach_check) and refuse with the reason if not (off: run anyway)")
     # fmt: on
 
     def __post_init__(self) -> None:

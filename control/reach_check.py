@@ -23,7 +23,10 @@ import numpy as np
 from control.grasp import GraspScore, GraspSelector
 from sim.scenes import Scene
 
-ACCEPT_FRACTION = 0.95  # a plan that needs more than this fraction of a limit counts as stopped by it
+# a plan that needs more than this fraction of a limit counts as stopped by it: the controller keeps a margin and
+# is held near a limit (``control.loop.STALL_NEAR``); on the shipped triangulation a plan at 0.92 of the strain limit
+# was accepted at 0.95 and MPPI then stalled at the limit with one target 8 mm short
+ACCEPT_FRACTION = 0.9
 SITE_RADIUS = 0.02  # m: a peak this close to a jaw's hold region, a clamp or a tie is "next to" it
 REGION_DISTANCE = 0.045  # m: how far along each direction ``ReachRegion`` drives the target
 
@@ -66,6 +69,13 @@ class ReachVerdict:
     peak_force: float
     seconds: float
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (G, 3) m the grasp checked
+
+    def to_json(self) -> dict:
+        return {"reachable": self.reachable, "limit": self.limit, "where": self.where,
+                "final_error_mm": (self.final_error * 1e3).round(3).tolist(), "peak_strain": round(self.peak_strain, 4),
+                "peak_jaw_strain": round(self.peak_jaw, 4), "peak_force_n": round(self.peak_force, 3),
+                "seconds": round(self.seconds, 3), "points_mm": (self.points * 1e3).round(2).tolist(),
+                "message": self.message()}  # fmt: skip
 
     def message(self) -> str:
         """One sentence for the user."""

@@ -17,6 +17,7 @@ from control.identify_loop import IdentifyingController, identifying_controller
 from control.loop import STALL_WINDOW, TASK_SETTINGS, ClosedLoop, LoopSettings, RunConfig
 from control.mppi import MPPIConfig
 from control.plant import Plant, PlantConfig
+from control.reach_check import ReachVerdict, check_reach, verdict_of
 from control.scenario import MAX_GRIPPER_DISTANCE, SCHEMA, Scenario, ScenarioError, TargetSpec
 from control.settings import replace_from
 from control.settle_check import check_settled
@@ -57,6 +58,8 @@ class RunResult:
     config: dict = field(default_factory=dict)
     identification: dict = field(default_factory=dict)  # the estimate after each fitted step (identification on)
     grasp: dict = field(default_factory=dict)  # the selected grasp and the best scored sets (point = "auto")
+    reach: dict = field(default_factory=dict)  # the reach check before autonomy (control.reach_check), if made
+    refused: str = ""  # why the run was refused before autonomy ("" if it ran)
     complete: bool = True  # False: stopped early on request (Ctrl-C), the iterations done so far
     peak_jaw_strain: float = 0.0  # plant, over the run: the largest jaw strain (the grasped tissue's mean strain)
     jaw_strain_limit: float = 0.3
@@ -160,24 +163,46 @@ def loop_settings(sections: dict[str, dict]) -> LoopSettings:
                         identify=replace_from(IdentifyConfig(), "identification", table["identification"]))  # fmt: skip
 
 
-def select_grasps(setup: ScenarioSetup) -> tuple[ScenarioSetup, dict]:
+def _selector(setup: ScenarioSetup, plant: Plant, task: Task) -> GraspSelector:
+    """A grasp selector (and reach checker) for ``task`` from the plant's current state, with the tissue's E as the
+    scenario states it (the predictor's ``stiffness_scale`` is MPPI's model mismatch, not the planner's) unless the
+    grasp settings give one."""
+    cfg, grasp = setup.settings.mppi, setup.grasp
+    scene = as_known(plant.scene, setup.scene)  # the controller's: no plant-only inclusion
+    if grasp.youngs_modulus is None:
+        grasp = dataclasses.replace(grasp, youngs_modulus=scene.material.youngs_modulus)
+    return GraspSelector(scene, task, plant.state, grasp, device=plant.device, rate_limit=cfg.rate_limit)
+
+
+def select_grasps(setup: ScenarioSetup) -> tuple[ScenarioSetup, dict, ReachVerdict]:
     """Grasp selection for the ``point = "auto"`` grippers: a plant with the start grasp settles, the selector
     scores candidates for the targets' goals from there (``control.grasp``, the predictor's prior E), and the
-    setup's scene takes the best grasp. Returns the new setup and a summary (selected points, the best sets)."""
+    setup's scene takes the best grasp that the reach check accepts (``control.reach_check.verdict_of``), or the best
+    one if none. Returns the new setup, a summary (selected points, the best sets) and that grasp's verdict."""
     plant = setup.settings.make_plant(setup.plant_scene)
     task = setup.settings.make_task(*scenario_targets(setup, plant))
-    cfg = setup.settings.mppi
-    grasp = setup.grasp
-    if grasp.youngs_modulus is None:
-        grasp = dataclasses.replace(grasp, youngs_modulus=cfg.stiffness_scale * plant.scene.material.youngs_modulus)
     t0 = time.perf_counter()
-    sel = GraspSelector(setup.scene, task, plant.state, grasp, device=plant.device, rate_limit=cfg.rate_limit)
+    sel = _selector(setup, plant, task)
     ranked = sel.select(grippers=setup.auto_grippers)
-    best = ranked[0]
-    summary = {"selected_mm": (best.points * 1e3).round(2).tolist(), "select_s": time.perf_counter() - t0,
-               "sets": len(ranked), "best": [s.to_json() for s in ranked[:5]],
-               "start": next(s.to_json() for s in ranked if s.preselected)}  # fmt: skip
-    return dataclasses.replace(setup, scene=setup.scene.with_grippers(best.points), auto_grippers=[]), summary
+    verdicts = [verdict_of(s, sel.scene, task) for s in ranked if s.refined]
+    best, verdict = ranked[0], verdict_of(ranked[0], sel.scene, task)
+    for s, v in zip([s for s in ranked if s.refined], verdicts, strict=True):
+        if v.reachable:
+            best, verdict = s, v
+            break
+    secs = time.perf_counter() - t0
+    verdict.seconds = secs
+    summary = {"selected_mm": (best.points * 1e3).round(2).tolist(), "select_s": secs,
+               "sets": len(ranked), "grippers": best.num_grippers, "best": [s.to_json() for s in ranked[:5]],
+               "start": next((s.to_json() for s in ranked if s.preselected), {})}  # fmt: skip
+    scene = setup.scene.with_grippers(best.points)
+    return dataclasses.replace(setup, scene=scene, auto_grippers=[]), summary, verdict
+
+
+def reach_verdict(setup: ScenarioSetup, plant: Plant, task: Task) -> ReachVerdict:
+    """Whether the setup's grasp reaches the task's goals within the limits (``control.reach_check``), from the
+    plant's current state, as the controller knows the tissue."""
+    return check_reach(_selector(setup, plant, task))
 
 
 def scenario_targets(setup: ScenarioSetup, plant: Plant) -> tuple[np.ndarray, ...]:
@@ -212,7 +237,7 @@ def build_scenario(scenario: Scenario) -> tuple[Scene, Plant, Task, MPPIConfig]:
     """Scene (with the plant's material), plant (settled), task and controller settings of a scenario."""
     setup = scenario_setup(scenario)
     if setup.auto_grippers:
-        setup, _ = select_grasps(setup)
+        setup, _, _ = select_grasps(setup)
     plant = setup.settings.make_plant(setup.plant_scene)
     task = setup.settings.make_task(*scenario_targets(setup, plant))
     check_settled(plant, task)  # a [mesh] scene must start within its limits
@@ -228,6 +253,7 @@ def run_scenario(
     progress: ProgressFn | None = None,
     config_overrides: dict | None = None,
     should_stop: Callable[[], bool] | None = None,
+    notify: Callable[[str], None] | None = None,
 ) -> RunResult:
     """Run the closed loop of ``scenario`` (``ClosedLoop``: measure, stop if every target is within tolerance,
     else one MPPI iteration and one plant step) for at most ``run.max_iterations`` iterations.
@@ -236,6 +262,9 @@ def run_scenario(
     ``config_overrides``: ``MPPIConfig`` fields (SI units) replaced after the scenario's own settings.
     A goal out of reach ends at max_iterations with a message; a plant blow-up is detected and reported.
     ``should_stop()``, asked after each iteration: True ends the run there, ``complete=False`` (Ctrl-C).
+    Unless ``run.check_reach`` is off, the reach check (``control.reach_check``; with ``point = "auto"`` the selected
+    grasp's) runs before the first iteration, ``notify(line)`` is told its verdict, and a goal out of reach is refused
+    there: no iteration, ``refused`` and ``message`` say which limit stops it and where.
     """
     t_setup = time.perf_counter()
     setup = scenario_setup(scenario)
@@ -243,15 +272,23 @@ def run_scenario(
     if config_overrides:
         settings = dataclasses.replace(settings, mppi=dataclasses.replace(settings.mppi, **config_overrides))
     setup = dataclasses.replace(setup, settings=settings)
-    grasp = {}
+    grasp, verdict = {}, None
     if setup.auto_grippers:
-        setup, grasp = select_grasps(setup)
+        setup, grasp, verdict = select_grasps(setup)
     plant = settings.make_plant(setup.plant_scene)
     task = settings.make_task(*scenario_targets(setup, plant))
     check_settled(plant, task)  # a [mesh] scene must start within its limits
+    if settings.run.check_reach:
+        if verdict is None:
+            verdict = reach_verdict(setup, plant, task)
+        if notify is not None:
+            notify(f"reach check ({verdict.seconds:.1f} s): {verdict.message()}")
     loop = ClosedLoop.from_settings(plant, task, settings, controller=setup.controller(plant))
     config = loop.config
     setup_s = time.perf_counter() - t_setup
+    reach = {} if verdict is None else verdict.to_json()
+    if verdict is not None and settings.run.check_reach and not verdict.reachable:
+        return _refused(setup, loop, task, settings, verdict, setup_s, grasp, reach, scenario.device)
     step = loop.last
     initial = step.errors.copy()
     errors, strains, grips, iter_s = [step.errors], [step.diagnostics.peak_strain], [plant.gripper_positions()], []
@@ -303,7 +340,27 @@ def run_scenario(
         device=scenario.device, seed=config.seed, variant=settings.run.variant,
         stiffness_scale=config.stiffness_scale, tolerance_mm=task.tolerance * 1e3, config=cfg,
         identification=_identification(loop.controller), grasp=grasp, complete=not stopped,
-        peak_jaw_strain=float(peak_jaw), jaw_strain_limit=float(task.jaw_strain_limit),
+        peak_jaw_strain=float(peak_jaw), jaw_strain_limit=float(task.jaw_strain_limit), reach=reach,
+    )  # fmt: skip
+
+
+def _refused(setup: ScenarioSetup, loop: ClosedLoop, task: Task, settings: LoopSettings, verdict: ReachVerdict,
+             setup_s: float, grasp: dict, reach: dict, device: str) -> RunResult:  # fmt: skip
+    """The result of a run refused before autonomy: no iteration, the reason in ``message`` and ``refused``."""
+    step, config = loop.last, loop.config
+    err = (step.errors * 1e3).tolist()
+    why = f"refused before autonomy: {verdict.message()}"
+    return RunResult(
+        scenario=setup.name, success=bool(step.converged), message=why, iterations=0, final_error_mm=err,
+        initial_error_mm=err, wall_time_s=0.0, setup_time_s=setup_s, time_per_iteration_s=0.0,
+        peak_strain=float(step.diagnostics.peak_strain), strain_limit=task.strain_limit,
+        peak_gripper_force_n=float(step.diagnostics.max_force), force_limit_n=float(task.force_limit),
+        error_mm=[err], gripper_mm=[(loop.plant.gripper_positions() * 1e3).tolist()],
+        strain=[float(step.diagnostics.peak_strain)], iteration_s=[], rollouts=config.rollouts,
+        horizon=config.horizon, device=device, seed=config.seed, variant=settings.run.variant,
+        stiffness_scale=config.stiffness_scale, tolerance_mm=task.tolerance * 1e3, config=dataclasses.asdict(config),
+        grasp=grasp, peak_jaw_strain=float(step.diagnostics.max_jaw_strain),
+        jaw_strain_limit=float(task.jaw_strain_limit), reach=reach, refused=verdict.message(),
     )  # fmt: skip
 
 

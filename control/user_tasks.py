@@ -8,6 +8,7 @@ scene's own grasp. A suite draws ``count`` tasks from one of ``DISTRIBUTIONS``:
   (uniform) in a direction uniform on the cap within 60 degrees of straight up.
 * ``above``: the same targets; the goal direction uniform on the whole sphere, kept only if the goal lies at least
   ``SUPPORT_CLEARANCE`` (5 mm) above the support and inside the workspace (a user may push, pull sideways or lift).
+* ``near``: as ``up60``, the goal 5 to 15 mm away (``NEAR_DISTANCE``): what one grasp moves within the strain limit.
 
 Each task is a scenario table (``control.scenario`` reads it: ``scene``, ``description``, ``targets`` with the
 vertex and ``goal_offset_mm``); it names no grippers, so a run uses the scene's preselected grasp unless the
@@ -21,9 +22,10 @@ import numpy as np
 
 from sim.scenes import Scene, make_scene
 
-DISTRIBUTIONS = ("up60", "above")
+DISTRIBUTIONS = ("up60", "above", "near")
 MIN_CLEARANCE = 0.02  # m: a target keeps this far from every clamped and tied node
 GOAL_DISTANCE = (0.015, 0.035)  # m: the goal's distance from the target's rest position
+NEAR_DISTANCE = (0.005, 0.015)  # m: the same for ``near``
 UP_CONE_DEG = 60.0  # up60: goal directions within this angle of +z; also what counts as the upper surface
 SUPPORT_CLEARANCE = 0.005  # m: a goal lies at least this far above the support
 
@@ -51,7 +53,7 @@ def upper_surface_vertices(scene: Scene, clearance: float = MIN_CLEARANCE) -> np
 
 def _direction(rng: np.random.Generator, distribution: str) -> np.ndarray:
     """(3,) a unit vector: uniform on the cap within ``UP_CONE_DEG`` of +z (up60) or on the sphere (above)."""
-    cos_min = np.cos(np.radians(UP_CONE_DEG)) if distribution == "up60" else -1.0
+    cos_min = -1.0 if distribution == "above" else np.cos(np.radians(UP_CONE_DEG))
     c = rng.uniform(cos_min, 1.0)
     phi = rng.uniform(0.0, 2.0 * np.pi)
     s = np.sqrt(max(0.0, 1.0 - c * c))
@@ -77,7 +79,8 @@ def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60") ->
     for vertex in rng.permutation(candidates):
         p = sc.surface_vertices[vertex]
         for _ in range(100):  # redraw a goal outside the workspace or under the support
-            offset = _direction(rng, distribution) * rng.uniform(*GOAL_DISTANCE)
+            offset = _direction(rng, distribution) * rng.uniform(*(NEAR_DISTANCE if distribution == "near" else
+                                                                   GOAL_DISTANCE))  # fmt: skip
             goal = p + offset
             if goal[2] >= floor and np.all((goal >= lo) & (goal <= hi)):
                 break

@@ -68,7 +68,6 @@ class Scene:
     max_colour_size: int | None = None
     cell: float | None = None  # m: tet grid spacing of a procedural scene (None: a mesh file's)
     source: object | None = None  # the sim.mesh_spec.MeshSpec a [mesh] scene was built from (None: another scene)
-    source: object | None = None  # the sim.mesh_spec.MeshSpec a [mesh] scene was built from (None: another scene)
 
     def __post_init__(self) -> None:
         if self.surface_vertices is None:

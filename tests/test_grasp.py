@@ -7,6 +7,7 @@ import pytest
 import warp as wp
 
 from control.grasp import GraspConfig, GraspScore, GraspSelector, candidate_points
+from control.grasp_servo import grasp_nodes
 from control.runner import build_scenario
 from control.scenario import parse_scenario
 from sim import make_scene
@@ -17,14 +18,14 @@ from sim.mesh import surface_nodes
 SIDEWAYS = {
     "scene": "patch",
     "grippers": [{"point": [0.05, 0.0, 0.0]}],
-    "targets": [{"point": [0.0, 0.025, 0.0], "goal_offset_mm": [0.0, 8.0, 0.0]}],
+    "targets": [{"point": [0.0, 0.025, 0.0], "goal_offset_mm": [0.0, 5.0, 0.0]}],
 }
 
 
 @pytest.fixture(scope="module")
 def sideways():
     scene, plant, task, cfg = build_scenario(parse_scenario(SIDEWAYS))
-    config = GraspConfig(candidates=16, local_candidates=4)
+    config = GraspConfig(candidates=16, local_candidates=4, second_gripper=False)
     sel = GraspSelector(scene, task, plant.state, config, rate_limit=cfg.rate_limit)
     return scene, task, sel, sel.select()
 
@@ -140,18 +141,22 @@ def test_a_scenario_gripper_at_auto_is_selected_and_reaches_the_goal():
         parse_scenario({**data, "grippers": [{"point": "best"}]})
 
 
-def test_the_monitored_tets_of_a_copy_are_the_scenes(sideways):
-    """The selector's per-copy strain mask (the clamps' part once, each node's near tets cached) is
-    Scene.strain_monitored_tets, on the patch and on the liver (tissue nodes, ligaments), for one and two grasps."""
+def test_the_hold_masks_of_a_copy_are_the_scenes(sideways):
+    """The selector's per-copy tissue-strain mask and jaw regions (control.grasp_servo.HoldMasks, the fixed parts
+    computed once) are those Scene.build gives the same grasp, on the patch and on the liver (tissue nodes,
+    ligaments), for one and two grippers."""
     target = {"point": [-0.045, -0.02, 0.07], "goal_offset_mm": [0.0, 0.0, 10.0]}
     liver = build_scenario(parse_scenario({"scene": "liver", "targets": [target]}))
     liver_sel = GraspSelector(liver[0], liver[2], liver[1].state, GraspConfig(candidates=4))
     for scene, task, sel in ((sideways[0], sideways[1], sideways[2]), (liver[0], liver[2], liver_sel)):
-        held = [scene.grasped_nodes(p) for p in candidate_points(scene, 6, task.rest_points)]
-        for nodes in held + [np.r_[held[0], held[1]], held[2]]:  # the last: cached nodes again
-            expected = scene.strain_monitored_tets(np.r_[nodes, scene.fixed])
-            assert 0 < expected.sum() < len(expected)
-            np.testing.assert_array_equal(sel._monitored(nodes), expected)
+        pts = candidate_points(scene, 6, task.rest_points)
+        for points in (pts[[0]], pts[[1]], pts[[0, 3]], pts[[2]]):
+            model = scene.with_grippers(points).build()
+            monitored, jaw = sel.ctx.masks(points, grasp_nodes(scene, points))
+            np.testing.assert_array_equal(monitored, model.tet_strain_monitored_np)
+            np.testing.assert_array_equal(jaw, model.tet_jaw_np)
+            assert 0 < monitored.sum() < len(monitored) and set(jaw[jaw >= 0]) == set(range(len(points)))
+            assert not np.any(monitored & (jaw >= 0))  # a held tet counts in its jaw's strain, not the tissue's
 
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
@@ -189,7 +194,8 @@ def test_a_batch_split_among_cpu_threads_scores_as_one_piece(scenario, monkeypat
 
     spec = SIDEWAYS if scenario == "sideways" else TWO_GRIPPERS
     scene, plant, task, cfg = build_scenario(parse_scenario(spec))
-    config = GraspConfig(candidates=6, local_candidates=0, refine=0, pair_top=2, substeps=2, iterations=2, plan_steps=6)
+    config = GraspConfig(candidates=6, local_candidates=0, refine=0, pair_top=2, substeps=2, iterations=2, plan_steps=6,
+                         second_gripper=False)
     sel = GraspSelector(scene, task, plant.state, config, rate_limit=cfg.rate_limit)
     sets = np.array([s.points for s in sel.select()])  # (C, G, 3), the preselected set among them
     assert len(sets) >= 5

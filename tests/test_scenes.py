@@ -208,8 +208,9 @@ def test_liver_rests_on_support_and_stays_tied(scenes, name):
 
 
 def test_a_lobe_lifts_and_retracts_several_centimetres(scenes):
-    """The scene's point: the default grasp lifts the right lobe 35 mm up and back toward the diaphragm; the tissue
-    30 mm away follows (it does not tent around the jaw) and the strain limit holds beyond the exclusion radius."""
+    """The default grasp lifts the right lobe 35 mm up and back toward the diaphragm; the tissue 30 mm away follows
+    (it does not tent around the jaw). The tissue next to the jaw is measured: at 35 mm it is over the 0.2 limit
+    (0.32 on this grid), under the 0.38 at which liver tissue fails, the jaw's own mean strain alike, at a few N."""
     from control.plant import Plant
 
     s = scenes["liver"]
@@ -226,7 +227,9 @@ def test_a_lobe_lifts_and_retracts_several_centimetres(scenes):
     moved = np.einsum("vk,vkj->vj", w, (plant.positions() - start)[plant.model.tets_np[tet]])
     near = np.abs(np.linalg.norm(s.surface_vertices - g0, axis=1) - 0.03) < 0.005
     assert np.median(moved[near] @ d) > 0.015  # the tissue 30 mm from the grasp moves over 15 mm with it
-    assert diag.peak_strain < 0.2 and diag.max_force < 8.0
+    assert 0.2 < diag.peak_strain < 0.38 and 0.2 < diag.max_jaw_strain < 0.38 and diag.max_force < 8.0
+    c = plant.model.rest_positions_np[plant.model.tets_np[diag.peak_tet]].mean(axis=0)
+    assert np.linalg.norm(c - s.gripper_points[0]) < s.jaw_radius + 0.01  # the peak lies next to the jaw
 
 
 def test_grippers_hold_the_liver_not_the_ligament(scenes):

@@ -23,8 +23,8 @@ def test_schema_is_the_config_fields_with_a_section():
         "controller": {"variant", "rollouts", "horizon", "dt", "temperature", "ess_fraction", "noise_std_mm",
                        "noise_beta", "rate_limit_mm", "adaptive_temperature", "zero_sample"},
         "cost": {"tracking", "terminal", "control_rate", "smoothness", "strain", "force"},
-        "safety": {"strain_limit", "force_limit_n"},
-        "run": {"tolerance_mm", "max_iterations", "seed", "device"},
+        "safety": {"strain_limit", "jaw_strain_limit", "force_limit_n"},
+        "run": {"tolerance_mm", "max_iterations", "seed", "device", "check_reach"},
         "identification": {"enabled", "substeps", "iterations", "position_noise_mm", "force_noise", "force_noise_rel",
                            "prior_std", "process_std", "fd_step", "gauss_newton_iterations", "probe_copies",
                            "probe_step", "step_limit", "factor_range", "observe"},
@@ -33,7 +33,7 @@ def test_schema_is_the_config_fields_with_a_section():
                   "stop_fraction", "hold_speed", "patience", "strain_weight", "force_weight", "pair_top",
                   "rate_limit_mm", "substeps",
                   "iterations", "youngs_modulus", "max_copies", "gravity", "refine", "refine_substeps",
-                  "refine_iterations", "keep_margin"},
+                  "refine_iterations", "keep_margin", "second_gripper", "pair_radius_mm", "pairs"},
     }  # fmt: skip
     # every key is a described field of one config class, and its default passes its own check
     for table in SCHEMA.values():

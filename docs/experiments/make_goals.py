@@ -11,8 +11,9 @@ four surface points at and around the default grasp (under it, 12 mm toward the 
 each, the largest goal offset of 40, 37.5, ..., 5 mm (3-D) is taken that the plant reaches by a straight drive
 (``control.reach.drive_to``) with its peak tissue strain at most STRAIN_CAP (below the strain limit, 0.2, so the
 controller keeps a margin), its jaw strain under its limit and its gripper force at most FORCE_CAP on the CPU liver,
-and within the limits on ``liver-fine``. The triangulation's two goals are scaled down together (1, 0.95, ...) until
-the drive of both grippers reaches them within the same caps.
+and within the limits on ``liver-fine``, and that the project's reach check accepts (``control.reach_check``). The
+triangulation's two goals are scaled down together (1, 0.95, ...) until the drive of both grippers reaches them
+within the same caps and the reach check accepts them.
 
 The tissue strain counts every tissue tet outside the jaws' hold regions (``Scene.jaw_tets``); at the previous goals
 (30-40 mm, chosen when the strain 40 mm around the grasp was not measured) the tissue next to the jaw reached
@@ -23,12 +24,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from control.grasp import GraspConfig, GraspSelector
 from control.plant import Plant
 from control.reach import drive_to
+from control.reach_check import check_reach
+from control.task import Task
 from sim import configure_warp
 from sim.scenes import Scene, make_scene
 
-STRAIN_CAP_PATCH = 0.15
+STRAIN_CAP_PATCH = 0.12
 STRAIN_CAP = 0.18  # the CPU liver's drive; liver-fine's must stay under the limit itself
 STRAIN_LIMIT = 0.2
 FORCE_CAP = 6.0  # N (limit 8 N)
@@ -58,11 +62,18 @@ def surface_vertex_near(scene: Scene, point: np.ndarray) -> int:
 
 
 def check(scene: Scene, vertices: list[int], offsets: np.ndarray, strain_cap: float) -> tuple[bool, object]:
+    """Whether the plant reaches the goals by a straight drive within the caps and the project's reach check
+    (``control.reach_check``, the limits 0.2 / 0.3 / 8 N) accepts them; the drive's result."""
     plant = Plant(scene)
     tet, w = scene.embed(scene.surface_vertices[vertices], plant.model)
     goals = plant.points(tet, w) + offsets
+    task = Task(point_tet=tet, point_weights=w, goals=goals, rest_points=scene.surface_vertices[vertices],
+                strain_limit=STRAIN_LIMIT, jaw_strain_limit=JAW_LIMIT, force_limit=8.0)  # fmt: skip
+    verdict = check_reach(GraspSelector(scene, task, plant.state, GraspConfig()))
     r = drive_to(plant, tet, w, goals, strain_limit=strain_cap, force_limit=FORCE_CAP, jaw_strain_limit=JAW_LIMIT)
-    return r.reached, r
+    if not verdict.reachable:
+        r.why = f"reach check: {verdict.message()}"
+    return r.reached and verdict.reachable, r
 
 
 def patch() -> None:
