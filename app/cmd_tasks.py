@@ -19,6 +19,7 @@ def tasks_cmd(
     oracle_singles: int = 16,
     oracle_pairs: int = 6,
     resume: bool = False,
+    processes: int = 1,
     ray: bool = False,
     workers: int | None = None,
     gpus_per_run: float | None = None,
@@ -44,6 +45,7 @@ def tasks_cmd(
         oracle_singles: single grasps the oracle runs per task.
         oracle_pairs: pairs of grippers the oracle runs per task.
         resume: continue in OUT_DIR: runs already in its runs.jsonl are not run again.
+        processes: worker processes of this machine, each running whole tasks (on a GPU they share the card).
         ray: run on a local Ray (control/sweep_ray.py), --workers of them.
         workers: Ray workers (default: as the machine's cores or GPUs hold).
         gpus_per_run: share of a GPU per Ray worker for CUDA runs (0.125: eight workers per card).
@@ -73,6 +75,8 @@ def tasks_cmd(
     runs = user_study.study_runs(scene, count, seed, distribution, tuple(strategies), device, fine, oracle_singles,
                                  oracle_pairs)  # fmt: skip
     engine = user_study.run_study_in_process
+    if processes > 1:
+        engine = user_study.StudyPool(processes)
     if ray:
         from control.sweep_ray import RayEngine
 

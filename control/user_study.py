@@ -7,13 +7,16 @@ closed loop through the sweep machinery (``control.sweep``: runs.jsonl, ``--resu
   with the reason;
 * ``oracle``: a dense search of grasps, each run closed loop without the reach check: ``ORACLE_SINGLES`` single
   grasps (a farthest-point sample of the reachable surface within ``ORACLE_RADIUS`` of the target, and a few beyond)
-  and ``ORACLE_PAIRS`` pairs of them, the preselected grasp and the project's choice among them (so that the oracle
-  solves every task the project solves). A task counts as solved by the oracle if any of its runs reaches the goal.
+  and ``ORACLE_PAIRS`` pairs of them; the preselected grasp's run and the project's choice count among them (so that
+  the oracle solves every task either solves). A task counts as solved by the oracle if any of its runs reaches the
+  goal.
 
 ``study_runs`` lists the runs; ``summarize`` turns the records into per-task outcomes and the report's table.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -42,8 +45,8 @@ def task_safety(scene: str) -> dict:
 def oracle_grasps(scene_name: str, target: np.ndarray, singles: int = ORACLE_SINGLES,
                   pairs: int = ORACLE_PAIRS) -> list[np.ndarray]:  # fmt: skip
     """The oracle's grasp sets for a target at rest point ``target`` (3,) m: ``singles`` single grasps (three
-    quarters within ``ORACLE_RADIUS`` of the target; nearest the target first), ``pairs`` pairs of the singles
-    nearest the target, then the preselected grasp (each (G, 3) m)."""
+    quarters within ``ORACLE_RADIUS`` of the target; nearest the target first) and ``pairs`` pairs of the singles
+    nearest the target (each (G, 3) m). The preselected grasp's and the project's runs count too (``summarize``)."""
     sc = make_scene(scene_name)
     t = np.asarray(target, float).reshape(1, 3)
     near = candidate_points(sc, singles - 3 * singles // 4, t, None, 3 * singles // 4, ORACLE_RADIUS)
@@ -56,7 +59,7 @@ def oracle_grasps(scene_name: str, target: np.ndarray, singles: int = ORACLE_SIN
             if made < pairs and gap < np.linalg.norm(order[i] - order[j]) <= ORACLE_RADIUS:
                 sets.append(np.stack([order[i], order[j]]))
                 made += 1
-    return sets + [np.asarray(sc.gripper_points, float)]
+    return sets
 
 
 def study_runs(scene: str, count: int, seed: int, distribution: str = "up60",
@@ -116,9 +119,10 @@ def summarize(records: list[dict]) -> dict:
             entry["oracle"] = {**best, "runs": runs}
         else:
             entry[group] = outcome
-    for entry in tasks.values():  # the oracle's search includes the project's choice
-        if "oracle" in entry and entry.get("project", {}).get("solved") and not entry["oracle"]["solved"]:
-            entry["oracle"] = {**entry["project"], "runs": entry["oracle"]["runs"], "from_project": True}
+    for entry in tasks.values():  # the oracle's search includes the preselected grasp and the project's choice
+        for other in ("preselected", "project"):
+            if "oracle" in entry and entry.get(other, {}).get("solved") and not entry["oracle"]["solved"]:
+                entry["oracle"] = {**entry[other], "runs": entry["oracle"]["runs"], "from": other}
     totals = {}
     for s in STRATEGIES:
         rows = [t[s] for t in tasks.values() if s in t]
@@ -181,9 +185,52 @@ def task_lines(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _task_records(runs: list[SweepRun]) -> list[dict]:
+    """Every record of one task's runs in order, its oracle's ending once a run reaches the goal (the preselected
+    grasp's and the project's count; a worker process's job: ``StudyPool``)."""
+    out, solved = [], False
+    for r in runs:
+        if r.group == "oracle" and solved:
+            continue
+        record = execute_run(r)
+        if record is None:
+            continue
+        out.append(record)
+        res = record.get("result") or {}
+        solved |= bool(res.get("success")) and not res.get("refused")  # any strategy's success is the oracle's
+    return out
+
+
+@dataclass
+class StudyPool:
+    """A study's engine (``control.sweep.run_sweep``'s) with ``workers`` processes of this machine, each running
+    whole tasks (``_task_records``): on one GPU, processes that share the card overlap one another's host work."""
+
+    workers: int = 2
+
+    def __call__(self, runs: list[SweepRun], on_record, log) -> dict:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        by_task: dict[str, list[SweepRun]] = {}
+        for r in runs:
+            by_task.setdefault(r.params["task"], []).append(r)
+        done = 0
+        ctx = multiprocessing.get_context("spawn")  # no forked Warp or CUDA state
+        with ProcessPoolExecutor(self.workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_task_records, rs): label for label, rs in by_task.items()}
+            for f in as_completed(futures):
+                for record in f.result():
+                    on_record(record)
+                    done += 1
+                log(f"[{done}/{len(runs)}] task {futures[f]} done")
+        return {"engine": f"{self.workers} processes (an oracle's task ends at its first success)",
+                "workers": self.workers}  # fmt: skip
+
+
 def run_study_in_process(runs: list[SweepRun], on_record, log) -> dict:
-    """``control.sweep.run_in_process`` for a study: once one oracle run of a task reaches its goal, the task's
-    other oracle runs are skipped (the oracle's verdict is made; the report counts the runs made)."""
+    """``control.sweep.run_in_process`` for a study: once a run of a task reaches its goal (any strategy's), the task's
+    remaining oracle runs are skipped (the oracle's verdict is made; the report counts the runs made)."""
     solved: set[str] = set()
 
     def execute(r: SweepRun, stop):
@@ -196,7 +243,7 @@ def run_study_in_process(runs: list[SweepRun], on_record, log) -> dict:
             continue
         on_record(record)
         res = record.get("result") or {}
-        if run.group == "oracle" and res.get("success") and not res.get("refused"):
+        if res.get("success") and not res.get("refused"):  # any strategy's success is the oracle's
             solved.add(run.params["task"])
         log(f"[{i}/{len(runs)}] {describe(run, record)}")
     return {"engine": "in process (an oracle's task ends at its first success)", "workers": 1}
