@@ -57,7 +57,7 @@ def sweep_cmd(
         quiet: no line per run and no tables in the terminal.
     """
     from control.experiment_report import code_commit, load_note, machine_description
-    from control.sweep import expand, run_in_process, run_sweep
+    from control.sweep import expand, run_device, run_in_process, run_sweep
     from control.sweep_file import load_sweep
     from control.sweep_report import print_tables, write_summary
     from sim.checks import check_device
@@ -85,8 +85,7 @@ def sweep_cmd(
         if first < 1:
             raise SystemExit(f"error: --first {first}: give at least 1")
         runs = runs[:first]
-    devices = sorted({str(r.settings.get("run", {}).get("device") or r.scenario.get("run", {}).get("device", "cpu"))
-                      for r in runs})  # fmt: skip
+    devices = sorted({run_device(r) for r in runs})
     name = Path(spec.path).stem
     if not use_ray and not dry_run:  # on Ray the workers' machines have the devices, not necessarily this one
         for d in devices:
@@ -110,7 +109,11 @@ def sweep_cmd(
             "runs_per_minute": 60.0 * ran / outcome.elapsed_s if outcome.elapsed_s > 0 else None,
             "load_start": load0, "load_end": os.getloadavg()[0], "commit": code_commit()}  # fmt: skip
     statuses = [r.get("status", "ok") for r in outcome.records.values()]
-    header = _header(spec, name, outcome, info, devices, statuses, load_note(), machine_description(devices[0]),
+    try:
+        machine = machine_description(devices[0])
+    except Exception:  # a driver without the workers' device (a cluster's GPUs): describe its CPU
+        machine = machine_description("cpu") + " (the driver; the workers' nodes are in engine.json)"
+    header = _header(spec, name, outcome, info, devices, statuses, load_note(), machine,
                      _command(sweep, out_dir, sets, device, use_ray, ray_address, workers, cpus_per_run,
                               gpus_per_run, first))  # fmt: skip
     t_report = time.perf_counter()

@@ -126,7 +126,7 @@ def row(out: Path, n: int) -> dict | None:
             "ok": sum(r.get("status") == "ok" for r in records), "start": start}  # fmt: skip
 
 
-def table(rows: list[dict], share: float) -> str:
+def table(rows: list[dict], share: float | None) -> str:
     base = rows[0]
     ref = {r["key"]: strip_timing(r) for r in base["records"]}
     lines = ["| workers | GPUs | runs | ok | loop s | runs per minute | efficiency | GPU utilisation % (per card) | "
@@ -138,7 +138,8 @@ def table(rows: list[dict], share: float) -> str:
         mine = {x["key"]: strip_timing(x) for x in r["records"]}
         differ = sum(mine.get(k) != v for k, v in ref.items() if k in mine)
         same = "same" if differ == 0 and set(mine) == set(ref) else f"{differ} differ of {len(set(mine) & set(ref))}"
-        lines.append(f"| {r['workers']} | {r['workers'] * share:g} | {r['runs']} | {r['ok']} | {r['loop_s']:.1f} | "
+        gpus = f"{r['workers'] * share:g}" if share else "-"
+        lines.append(f"| {r['workers']} | {gpus} | {r['runs']} | {r['ok']} | {r['loop_s']:.1f} | "
                      f"{r['rpm']:.1f} | {100 * eff:.0f}% | {util} | {r['start_s']:.1f} | {r['first_extra_s']:.2f} | "
                      f"{r['ray_init_s']:.1f} | {r['latency_ms']:.1f} | {r['report_s']:.1f} | {same} |")  # fmt: skip
     return "\n".join(lines)
@@ -158,6 +159,8 @@ def main(argv: list[str] | None = None) -> None:
                    "/tmp/sweep_scaling)")  # fmt: skip
     p.add_argument("--timeout-s", type=float, default=3600.0, help="limit of one count's sweep")
     p.add_argument("--report", action="store_true", help="only rebuild the table from OUT")
+    p.add_argument("--commit", default=None, help="the code's commit for the table (default: what the sweeps "
+                   "recorded; give it where the machine's copy has no git metadata)")  # fmt: skip
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     if not a.report:
@@ -175,10 +178,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     text = "\n".join([
         f"# Sweep scaling: {a.sweep} through `tissue-mppi sweep --ray`", "",
-        f"Cards: {cards}; {os.cpu_count()} CPU cores. Code: commit {rows[0]['commit']}. Each worker "
-        f"{a.gpus_per_run:g} GPU, {a.cpus_per_run:g} CPU. Command: `python -m bench.sweep_scaling "
+        f"Cards: {cards}; {os.cpu_count()} CPU cores. Code: commit {a.commit or rows[0]['commit']}. Each worker "
+        + (f"{a.gpus_per_run:g} GPU, " if a.device.startswith("cuda") else "")
+        + f"{a.cpus_per_run:g} CPU. Command: `python -m bench.sweep_scaling "
         f"{' '.join(shlex.quote(x) for x in (argv or sys.argv[1:]))}`.", "",
-        table(rows, a.gpus_per_run), "",
+        table(rows, a.gpus_per_run if a.device.startswith("cuda") else None), "",
         "Loop s: from the workers' creation to the last record (Ray's own start apart). Efficiency: runs per minute "
         "against the first count's, scaled by the worker ratio. Utilisation: nvidia-smi's mean per card while the "
         "loop ran. Summary s: writing summary.md and its plots at the end.",

@@ -70,6 +70,11 @@ class SweepRun:
         return " ".join(parts + ([f"repeat {self.repeat}"] if self.repeat else []))
 
 
+def run_device(run: SweepRun) -> str:
+    """The Warp device a run asks for: the sweep's run.device, else its scenario's, else cpu."""
+    return str(run.settings.get("run", {}).get("device") or run.scenario.get("run", {}).get("device") or "cpu")
+
+
 def run_key(group: str, name: str, scenario: dict, settings: dict, config: dict, fine: bool, repeat: int) -> str:
     """The identity of a run: its group, scenario (name and a digest of its table), settings, config, fine mesh
     and repeat. Two runs with one key give the same result (on the CPU, to the bit)."""

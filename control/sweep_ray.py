@@ -5,7 +5,7 @@ A worker is a Ray actor (``SweepWorker``): one process, started once, with ``num
 ``TISSUE_MPPI_CPU_THREADS``) and ``num_gpus`` of a card (1: a card of its own; 0.5: half of one, two workers
 sharing it); Ray shows it only its own card, as ``cuda``. It runs one run at a time with ``control.sweep.
 execute_run`` (the function the in-process engine calls) and keeps Warp's loaded kernels for the runs it gets;
-each run builds its own scene, plant and controller (12-90 ms for the shipped scenes on the CPU), so that nothing
+each run builds its own scene, plant and controller (about 10-90 ms for the shipped scenes on the CPU), so that nothing
 of one run reaches the next. The driver hands each idle worker the next run and takes the records as runs end
 (``ray.wait``), each written to runs.jsonl at once: Ctrl-C or a lost driver loses nothing that finished.
 
@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from control.sweep import MAX_ATTEMPTS, SweepRun, execute_run, make_record
+from control.sweep import MAX_ATTEMPTS, SweepRun, execute_run, make_record, run_device
 from control.sweep_file import SweepError
 from sim.interrupt import StopRequest, graceful_sigint
 
@@ -130,8 +130,8 @@ class RayEngine:
     def plan(self, ray, runs: Sequence[SweepRun]) -> tuple[int, float, float]:
         """(workers, cpus per worker, gpus per worker) for ``runs`` on this cluster; SweepError where it cannot."""
         res = ray.cluster_resources()
-        cuda = any(str(r.settings.get("run", {}).get("device", "cpu")).startswith("cuda") for r in runs)
-        if any(str(r.settings.get("run", {}).get("device", "")).startswith("cuda:") for r in runs):
+        cuda = any(run_device(r).startswith("cuda") for r in runs)
+        if any(run_device(r).startswith("cuda:") for r in runs):
             raise SweepError("run.device = 'cuda:N' under --ray: each worker sees its own card as cuda; give "
                              "--device cuda")  # fmt: skip
         gpus = (self.gpus_per_run or 1.0) if cuda else 0.0  # a CPU run takes no card
