@@ -52,10 +52,10 @@ class GraspConfig:
     with 32 + 16 per gripper, over its 30 s)."""
 
     # fmt: off
-    candidates: int = setting(32, "[1, 4096]", section="grasp", label="Grasp candidates", step=1,
+    candidates: int = setting(12, "[1, 4096]", section="grasp", label="Grasp candidates", step=1,
                               help="surface points sampled per selection, split evenly among the grippers whose "
                                    "grasp may change (the scenario's own grasp is added)")
-    local_candidates: int = setting(16, "[0, 4096]", section="grasp", step=1,
+    local_candidates: int = setting(20, "[0, 4096]", section="grasp", step=1,
                                     help="more candidates sampled near the targets (within local_radius), split "
                                          "as candidates")
     local_radius: float = setting(0.06, "(0, 1]", unit="m", display="mm", section="grasp",
@@ -87,10 +87,10 @@ class GraspConfig:
     rate_limit: float | None = setting(None, "(0, 0.05]", kind=float, optional=True, unit="m", display="mm",
                                        section="grasp", help="gripper travel per control step (None: the "
                                        "controller's)")
-    substeps: int = setting(4, "[1, 100]", section="grasp",
-                            help="XPBD substeps of the copies (the predictor's 2 x 2 put the liver's peak strain "
-                                 "on liver_2's grasp at 0.21 where 4 x 4 gives 0.14 and the plant's 10 x 10 0.09: "
-                                 "a truncated solve lags the gripper and over-strains)")
+    substeps: int = setting(10, "[1, 100]", section="grasp",
+                            help="XPBD substeps of the copies: the plant's 10 (a truncated solve of longer substeps "
+                                 "is softer than the plant: at 4 x 4 the plant's settled liver sank 10 mm at a "
+                                 "target on its dome within a plan, at 10 x 4 as at the plant's 10 x 10 it stays)")
     iterations: int = setting(4, "[1, 200]", section="grasp", help="XPBD sweeps per substep of the copies")
     refine: int = setting(3, "[0, 4096]", section="grasp", label="Grasps refined", step=1,
                           help="the best this many (and the scenario's own grasp) are scored again with the plant's "
@@ -110,7 +110,7 @@ class GraspConfig:
                                         "pairs (a second gripper that shares the lift or holds the tissue back)")
     pair_radius: float = setting(0.06, "(0, 1]", unit="m", display="mm", section="grasp",
                                  help="a second gripper lies at most this far from the first")
-    pairs: int = setting(24, "[1, 4096]", section="grasp", help="pairs scored for a second gripper at most")
+    pairs: int = setting(8, "[1, 4096]", section="grasp", help="pairs scored for a second gripper at most")
     keep_margin: float = setting(0.5, "[0, 1]", section="grasp",
                                  help="when no grasp set is predicted to reach the goal, the preselected grasp (if "
                                       "predicted within the limits) stays first unless another's predicted final "
@@ -119,10 +119,9 @@ class GraspConfig:
 
     @classmethod
     def gpu(cls, **kw) -> GraspConfig:
-        """A GPU's budget: 128 + 32 candidates (split among the grippers), the best 8 refined (on an H200 at f5a64d5:
-        liver_1 and liver_4 on liver-fine in 1.84 and 1.65 s, the same best grasps as with 256 + 64 and 16 refined in
-        1.97 and 2.41 s)."""
-        return cls(**{"candidates": 128, "local_candidates": 32, "refine": 8, **kw})
+        """A GPU's budget: 64 + 48 candidates (split among the grippers), the best 6 refined, 16 pairs for a second
+        gripper (the copies at the plant's 10 substeps cost 2.5 x the 4 x 4 steps they took before)."""
+        return cls(**{"candidates": 64, "local_candidates": 48, "refine": 6, "pairs": 16, **kw})
 
     @classmethod
     def for_device(cls, device: str, **kw) -> GraspConfig:

@@ -30,6 +30,7 @@ ORACLE_SINGLES = 16
 ORACLE_PAIRS = 6
 ORACLE_RADIUS = 0.06  # m
 LIVER_SAFETY = {"strain_limit": 0.2, "force_limit_n": 8.0}  # the shipped liver scenarios' limits
+MAX_ITERATIONS = 60  # per run: a user-like task reached in the study takes 5 to 30 (the runner's default is 200)
 
 
 def fine_name(scene: str) -> str:
@@ -77,17 +78,17 @@ def study_runs(scene: str, count: int, seed: int, distribution: str = "up60",
     for k, task in enumerate(user_tasks(name, count, seed, distribution)):
         task = {**task, **task_safety(name)}
         label = f"{distribution}-s{seed}-t{k:03d}"
-        base = {"run": {"device": device}}
+        run = {"device": device, "max_iterations": MAX_ITERATIONS}
+        base = {"run": run}
         cases: list[tuple[str, dict, dict, dict]] = []
         if "preselected" in strategies:
-            cases.append(("preselected", task, {"run": {"device": device, "check_reach": False}}, {}))
+            cases.append(("preselected", task, {"run": {**run, "check_reach": False}}, {}))
         if "project" in strategies:
             cases.append(("project", with_grasp(task, "auto"), base, {}))
         if "oracle" in strategies:
             target = sc.surface_vertices[task["targets"][0]["vertex"]]
             for j, pts in enumerate(oracle_grasps(name, target, singles, pairs)):
-                cases.append(("oracle", with_grasp(task, pts), {"run": {"device": device, "check_reach": False}},
-                              {"grasp": j}))  # fmt: skip
+                cases.append(("oracle", with_grasp(task, pts), {"run": {**run, "check_reach": False}}, {"grasp": j}))
         for group, table, settings, extra in cases:
             params = {"task": label, **extra}
             key = run_key(group, label, table, settings, {}, False, 0)
