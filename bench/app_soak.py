@@ -37,6 +37,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
+PAGE_TIMEOUT_MS = 600_000  # the longest any page may take to answer (a software-rendered tab on a loaded machine)
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 STATUS = re.compile(r"(autonomy|teleop|idle) · [^\n]*success: (yes|no|-)\n\s*error \(mm\): ([^\n]*)\n[^\n]*\n([^\n]*)")
@@ -133,6 +134,7 @@ class Soak:
     # ------------------------------------------------------------------ pages
     def open_page(self, context, name: str):
         page = context.new_page()
+        page.set_default_timeout(PAGE_TIMEOUT_MS)  # a software-rendered page on a loaded machine answers late
 
         def console(msg) -> None:
             if msg.type == "error":
@@ -141,14 +143,14 @@ class Soak:
 
         page.on("pageerror", lambda e: self.page_errors.append(f"[{self.now():.0f} s] {name}: {e}"))
         page.on("console", console)
-        page.goto(self.url, timeout=300_000)
-        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=300_000)
-        page.wait_for_function("() => /has control/i.test(document.body.innerText)", timeout=300_000)
+        page.goto(self.url)
+        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')")
+        page.wait_for_function("() => /has control/i.test(document.body.innerText)")
         return page
 
     def take_control(self, page) -> str:
         """Until this tab has control: "reclaimed" (its browser's seat), or "taken" (Take control once free)."""
-        t_end = time.monotonic() + 300
+        t_end = time.monotonic() + PAGE_TIMEOUT_MS / 1e3
         pressed = False
         while time.monotonic() < t_end:
             text = page.inner_text("body")
@@ -158,7 +160,7 @@ class Soak:
                 page.get_by_role("button", name="Take control").dispatch_event("click")
                 pressed = True
             time.sleep(0.25)
-        raise RuntimeError("the operator's tab did not get control within 300 s")
+        raise RuntimeError(f"the operator's tab did not get control within {PAGE_TIMEOUT_MS / 1e3:.0f} s")
 
     def goal_inputs(self, page) -> list:
         ids = page.evaluate(GOAL_INPUTS, GOAL_LABEL)
@@ -209,13 +211,14 @@ class Soak:
                 last = st
                 if st["mode"] == "autonomy":
                     running_seen = True
-                elif st["mode"] == "idle" and not pressed and rec["outcome"] is None:
-                    page.get_by_role("button", name="Start autonomy").dispatch_event("click")
-                    pressed = True
-                elif st["mode"] == "idle" and running_seen and rec["outcome"] is None:
-                    ok = st["success"] == "yes"
-                    rec.update(outcome="reached" if ok else "stopped", after_s=round(self.now() - t_set, 1),
-                               reason=st["message"])  # fmt: skip
+                elif st["mode"] == "idle" and rec["outcome"] is None:
+                    if running_seen:  # the run toward this goal ended: how, the status line says
+                        ok = st["success"] == "yes"
+                        rec.update(outcome="reached" if ok else "stopped", after_s=round(self.now() - t_set, 1),
+                                   reason=st["message"])  # fmt: skip
+                    elif not pressed:
+                        page.get_by_role("button", name="Start autonomy").dispatch_event("click")
+                        pressed = True
             time.sleep(0.4)
         if rec["outcome"] is None:
             errs = last["errors_mm"] if last else []
@@ -246,8 +249,9 @@ class Soak:
         pw = sync_playwright().start()
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            op_context = browser.new_context(viewport={"width": 1280, "height": 800})
-            ob_contexts = [browser.new_context(viewport={"width": 640, "height": 480}) for _ in range(a.observers)]
+            # small windows: each tab renders the liver in software (SwiftShader) on the machine's CPU
+            op_context = browser.new_context(viewport={"width": 960, "height": 640})
+            ob_contexts = [browser.new_context(viewport={"width": 480, "height": 360}) for _ in range(a.observers)]
             op = self.open_page(op_context, "operator")
             self.reopens.append({"t_s": round(self.now(), 1), "how": self.take_control(op), "reopened": False})
             observers = [self.open_page(c, f"observer {i + 1}") for i, c in enumerate(ob_contexts)]
