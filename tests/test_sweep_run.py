@@ -157,3 +157,17 @@ def test_the_shipped_sweep_names_its_scenarios_and_the_protocol_runs_through_the
     """A shipped sweep by name, with --set over its fixed settings: 2 of paper_protocol's patch runs."""
     p = in_process(capsys, "sweep", "paper_protocol", "--dry-run", "--set", "run.max_iterations=1")
     assert p.returncode == 0 and "85 runs in 6 groups; varied: controller.rollouts; devices: cpu" in p.stdout
+
+
+def test_the_reach_check_and_grasp_selection_do_not_depend_on_the_runs_before_them(tmp_path):
+    """A run with the runner's checks on (the reach check where the runner has one) and a patch run whose grasp is
+    selected ("auto"), each run after the other in both orders in this process: the same records."""
+    auto = FAR.replace("[0.05, 0.0, 0.0]", '"auto"').replace("[0.5, 0.0, 0.0]", "[0.04, 0.0, 0.0]")
+    (tmp_path / "auto.toml").write_text(auto)  # patch_1's target, its grasp selected
+    text = 'scenarios = ["patch_2", "auto.toml"]\nseeds = [0]\n[set]\nrun.max_iterations = 2\ncontroller.rollouts = 8\n'
+    a, b = expand(load_sweep(write_sweep(tmp_path, text)))
+    first = [strip_timing(execute_run(r)) for r in (a, b)]
+    second = [strip_timing(execute_run(r)) for r in (b, a)][::-1]
+    assert all(r["status"] == "ok" for r in first), [r.get("error") for r in first]
+    assert first[1]["result"]["grasp"]["selected_mm"]  # the grasp was selected
+    assert first == second
