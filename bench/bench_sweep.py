@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-iterations", type=int, default=None, help="cap each run (default: the scenarios' own)")
     p.add_argument("--no-in-process", action="store_true", help="Ray only (no in-process baseline, no overhead)")
     p.add_argument("--deadline-s", type=float, default=None, help="start no configuration after this many seconds "
-                   "(default: none on the CPU, 210 on CUDA); the table says which were skipped")  # fmt: skip
+                   "(default: none on the CPU, 180 on CUDA); the table says which were skipped")  # fmt: skip
     p.add_argument("--out", type=Path, default=None, help="the table (default bench/results/sweep_throughput/"
                    "<card>-<commit>.md)")  # fmt: skip
     a = p.parse_args(argv)
@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
     cuda = a.device.startswith("cuda")
     n = a.runs or (16 if cuda else 8)
     worker_counts = a.workers or ([1, 2, 4] if cuda else [1, 2])
-    deadline = a.deadline_s if a.deadline_s is not None else (210.0 if cuda else math.inf)
+    deadline = a.deadline_s if a.deadline_s is not None else (180.0 if cuda else math.inf)
     cores = os.cpu_count() or 1
     runs = bench_runs(n, a.device, a.max_iterations)
     load0 = os.getloadavg()

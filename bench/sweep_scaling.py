@@ -8,8 +8,9 @@ creation to the last record), efficiency against the first count (runs per minut
 utilisation per card while the loop ran, the workers' start (process, imports, Warp and CUDA's init) and the first
 run's extra setup on a fresh worker (kernel loading), Ray's own start, the time to gather the results (the driver's
 latency per run beyond the worker's time; writing the summary and plots at the end), and whether the records are
-the same runs to the bit as the first count's (less the timing). Counts run earlier into the same OUT are kept, so the
-study may be split over several calls; --report rebuilds the table from OUT alone.
+the same runs to the bit as the first count's (less the timing). Counts run earlier into the same OUT are kept, and
+``--time-limit-s`` stops a count's sweep (Ctrl-C: its finished runs kept) so that the same command in a later call
+goes on with the rest (the table sums a count's calls); --report rebuilds the table from OUT alone.
 
     python -m bench.sweep_scaling --workers 1 2 4 8                       # a host with 8 GPUs
     python -m bench.sweep_scaling --workers 1 2 --gpus-per-run 0.5        # one GPU, two workers sharing it
@@ -22,6 +23,7 @@ import argparse
 import json
 import os
 import shlex
+import signal
 import statistics
 import subprocess
 import sys
@@ -63,51 +65,57 @@ def utilisation(path: Path, t0: float, t1: float) -> dict[str, float]:
 
 
 def run_count(a, n: int, out: Path) -> dict:
-    """One ``tissue-mppi sweep --ray --workers n`` into out/w<n>; its numbers."""
+    """One ``tissue-mppi sweep --ray --workers n`` into out/w<n> (``--resume`` where an earlier call began it); at
+    ``--time-limit-s`` it gets Ctrl-C (its finished runs kept, the next call goes on). Each call's numbers are
+    appended to out/w<n>.calls.jsonl."""
     folder = out / f"w{n}"
     cmd = [sys.executable, "-m", "app.cli", "sweep", a.sweep, "--ray", "--workers", str(n), "--out-dir", str(folder),
-           "--quiet", "--device", a.device] + [x for s in a.set for x in ("--set", s)]  # fmt: skip
-    if a.device.startswith("cuda"):
-        cmd += ["--gpus-per-run", f"{a.gpus_per_run:g}", "--cpus-per-run", f"{a.cpus_per_run:g}"]
-    else:
-        cmd += ["--cpus-per-run", f"{a.cpus_per_run:g}"]
+           "--quiet", "--device", a.device, "--cpus-per-run", f"{a.cpus_per_run:g}"]  # fmt: skip
+    cmd += [x for s in a.set for x in ("--set", s)]
+    cmd += ["--gpus-per-run", f"{a.gpus_per_run:g}"] if a.device.startswith("cuda") else []
     cmd += ["--first", str(a.first)] if a.first else []
     cmd += ["--resume"] if (folder / "runs.jsonl").exists() else []
-    smi_log = folder.with_suffix(".smi.csv")
     folder.parent.mkdir(parents=True, exist_ok=True)
-    smi = sample_gpus(smi_log) if a.device.startswith("cuda") else None
+    smi = sample_gpus(out / f"w{n}.smi.csv") if a.device.startswith("cuda") else None
     print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
     t0 = time.time()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout_s)
+        text, _ = proc.communicate(timeout=a.time_limit_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)  # the sweep stops: its finished runs are in runs.jsonl
+        text, _ = proc.communicate(timeout=300)
     finally:
         if smi is not None:
             smi.terminate()
     t1 = time.time()
-    (folder.parent / f"w{n}.log").write_text(p.stdout + p.stderr)
-    if p.returncode != 0:
-        print(f"  exit {p.returncode}: {(p.stdout + p.stderr).strip().splitlines()[-1:]}", flush=True)
-    meta = {"workers": n, "command": " ".join(shlex.quote(c) for c in cmd[2:]), "wall_s": t1 - t0,
-            "returncode": p.returncode, "t0": t0, "t1": t1}  # fmt: skip
-    (folder.parent / f"w{n}.json").write_text(json.dumps(meta, indent=1))
-    return meta
+    with (out / f"w{n}.log").open("a") as f:
+        f.write(text)
+    print("  " + (text.strip().splitlines() or [""])[-1][:300], flush=True)
+    eng = json.loads((folder / "engine.json").read_text()) if (folder / "engine.json").exists() else {}
+    call = {"workers": n, "command": " ".join(shlex.quote(c) for c in cmd[2:]), "returncode": proc.returncode,
+            "t0": t0, "t1": t1, "engine": eng}  # fmt: skip
+    with (out / f"w{n}.calls.jsonl").open("a") as f:
+        f.write(json.dumps(call) + "\n")
+    return call
 
 
 def row(out: Path, n: int) -> dict | None:
-    """The numbers of the count ``n`` found in ``out`` (None if it has not run)."""
-    folder = out / f"w{n}"
-    if not (folder / "engine.json").exists():
+    """The numbers of the count ``n`` found in ``out``, over all its calls (None if it has not run)."""
+    path = out / f"w{n}.calls.jsonl"
+    calls = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    calls = [c for c in calls if c["engine"].get("elapsed_s")]
+    if not calls:
         return None
-    eng = json.loads((folder / "engine.json").read_text())
-    meta = json.loads((out / f"w{n}.json").read_text()) if (out / f"w{n}.json").exists() else {}
-    records = read_records(folder)
-    loop = eng.get("elapsed_s") or eng.get("loop_s")
-    start = eng.get("t_start")
-    util = {}
-    if meta:
-        # the loop's window: the process's end less the report and Ray's shutdown, back by the loop's length
-        t_end = meta["t1"] - eng.get("report_s", 0.0) - eng.get("ray_shutdown_s", 0.0)
-        util = utilisation(folder.with_suffix(".smi.csv"), t_end - loop, t_end)
+    records = read_records(out / f"w{n}")
+    runs = sum(c["engine"].get("runs_this_call", 0) for c in calls)
+    loop = sum(c["engine"]["elapsed_s"] for c in calls)
+    util: dict[str, list[float]] = {}
+    for c in calls:  # the loop's window: the call's end less the summary and Ray's shutdown, back by the loop
+        e = c["engine"]
+        t_end = c["t1"] - e.get("report_s", 0.0) - e.get("ray_shutdown_s", 0.0)
+        for card, u in utilisation(out / f"w{n}.smi.csv", t_end - e["elapsed_s"], t_end).items():
+            util.setdefault(card, []).append(u)
     first_extra = []
     by_worker: dict[str, list[dict]] = {}
     for r in records:
@@ -116,22 +124,23 @@ def row(out: Path, n: int) -> dict | None:
         setups = [r["result"]["setup_time_s"] for r in recs if "result" in r]
         if len(setups) > 1:
             first_extra.append(setups[0] - statistics.median(setups[1:]))
-    lat = eng.get("dispatch_overhead_s", [])
-    return {"workers": n, "runs": eng.get("runs_this_call", len(records)), "records": records, "loop_s": loop,
-            "rpm": 60.0 * eng.get("runs_this_call", len(records)) / loop if loop else float("nan"), "util": util,
-            "start_s": statistics.median(eng["worker_start_s"]) if eng.get("worker_start_s") else float("nan"),
-            "first_extra_s": statistics.median(first_extra) if first_extra else float("nan"),
-            "ray_init_s": eng.get("ray_init_s", float("nan")), "latency_ms": 1e3 * statistics.median(lat) if lat
-            else float("nan"), "report_s": eng.get("report_s", float("nan")), "commit": eng.get("commit", "?"),
-            "ok": sum(r.get("status") == "ok" for r in records), "start": start}  # fmt: skip
+    every = lambda key: [x for c in calls for x in c["engine"].get(key, [])]
+    mean = lambda key: statistics.fmean(c["engine"].get(key, float("nan")) for c in calls)
+    med = lambda xs: statistics.median(xs) if xs else float("nan")
+    return {"workers": n, "calls": len(calls), "runs": runs, "records": records, "loop_s": loop,
+            "rpm": 60.0 * runs / loop, "util": {k: statistics.fmean(v) for k, v in sorted(util.items())},
+            "start_s": med(every("worker_start_s")), "first_extra_s": med(first_extra),
+            "ray_init_s": mean("ray_init_s"), "latency_ms": 1e3 * med(every("dispatch_overhead_s")),
+            "report_s": mean("report_s"), "commit": calls[-1]["engine"].get("commit", "?"),
+            "ok": sum(r.get("status") == "ok" for r in records)}  # fmt: skip
 
 
 def table(rows: list[dict], share: float | None) -> str:
     base = rows[0]
     ref = {r["key"]: strip_timing(r) for r in base["records"]}
-    lines = ["| workers | GPUs | runs | ok | loop s | runs per minute | efficiency | GPU utilisation % (per card) | "
-             "worker start s | first run's extra s | Ray start s | driver latency ms per run | summary s | "
-             "records against the first |", "|" + "---|" * 14]  # fmt: skip
+    lines = ["| workers | GPUs | runs (calls) | ok | loop s | runs per minute | efficiency | "
+             "GPU utilisation % (per card) | worker start s | first run's extra s | Ray start s | "
+             "driver latency ms per run | summary s | records against the first |", "|" + "---|" * 14]  # fmt: skip
     for r in rows:
         eff = r["rpm"] / (r["workers"] / base["workers"] * base["rpm"])
         util = " ".join(f"{k}:{v:.0f}" for k, v in r["util"].items()) or "-"
@@ -139,7 +148,7 @@ def table(rows: list[dict], share: float | None) -> str:
         differ = sum(mine.get(k) != v for k, v in ref.items() if k in mine)
         same = "same" if differ == 0 and set(mine) == set(ref) else f"{differ} differ of {len(set(mine) & set(ref))}"
         gpus = f"{r['workers'] * share:g}" if share else "-"
-        lines.append(f"| {r['workers']} | {gpus} | {r['runs']} | {r['ok']} | {r['loop_s']:.1f} | "
+        lines.append(f"| {r['workers']} | {gpus} | {r['runs']} ({r['calls']}) | {r['ok']} | {r['loop_s']:.1f} | "
                      f"{r['rpm']:.1f} | {100 * eff:.0f}% | {util} | {r['start_s']:.1f} | {r['first_extra_s']:.2f} | "
                      f"{r['ray_init_s']:.1f} | {r['latency_ms']:.1f} | {r['report_s']:.1f} | {same} |")  # fmt: skip
     return "\n".join(lines)
@@ -157,7 +166,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", action="append", default=[], help="a setting for every run (tissue-mppi sweep --set)")
     p.add_argument("--out", type=Path, default=Path("/tmp/sweep_scaling"), help="results folder (default "
                    "/tmp/sweep_scaling)")  # fmt: skip
-    p.add_argument("--timeout-s", type=float, default=3600.0, help="limit of one count's sweep")
+    p.add_argument("--time-limit-s", type=float, default=None, help="Ctrl-C a count's sweep after this many seconds "
+                   "(its finished runs kept: the same command again goes on with the rest)")  # fmt: skip
     p.add_argument("--report", action="store_true", help="only rebuild the table from OUT")
     p.add_argument("--commit", default=None, help="the code's commit for the table (default: what the sweeps "
                    "recorded; give it where the machine's copy has no git metadata)")  # fmt: skip
