@@ -40,6 +40,9 @@ def outcome(step: LoopStep, loop: ClosedLoop) -> Outcome | None:
         msg = f"converged: all targets within {tol:g} mm after {step.iteration} iterations"
         return Outcome(True, msg, "Autonomy finished", "success")
     if step.stalled:
+        if step.stalled == "progress":
+            msg = f"stopped: no progress in {loop.patience} iterations, error {errs} mm"
+            return Outcome(False, msg, "Autonomy stopped", "warning")
         limit = {"strain": "tissue strain", "jaw": "jaw strain"}.get(step.stalled, "gripper force")
         msg = (f"stopped: held at the {limit} limit without progress for {STALL_WINDOW} iterations, error {errs} mm: "
                "the goal is out of reach")  # fmt: skip

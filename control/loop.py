@@ -49,6 +49,9 @@ class RunConfig:
                           help="the Warp device of the plant and the controller")
     variant: str = setting("improved", choices=VARIANTS, section="controller",
                            help="improved: the default MPPI; plain: eqs. (11)-(14) exactly (MPPIConfig.plain)")
+    patience: int = setting(0, "[0, 100000]", section="run",
+                            help="a run whose largest target error has not come 0.5 mm closer in this many iterations "
+                                 "ends (0: never; a run held at a limit ends after 30 anyway)")
     check_reach: bool = setting(True, section="run",
                                 help="before autonomy, check that the grasp reaches the goals within the limits "
                                      "(control.reach_check) and refuse with the reason if not (off: run anyway)")
@@ -154,7 +157,8 @@ class LoopStep:
     converged: bool  # every target within the task's tolerance
     exhausted: bool  # not converged and the iteration limit reached
     finite: bool = True  # False once the plant's state is not finite (a numerical blow-up)
-    stalled: str = ""  # "strain", "jaw" or "force": not converged, held at that limit without progress (STALL_WINDOW)
+    stalled: str = ""  # "strain", "jaw" or "force": not converged, held at that limit without progress (STALL_WINDOW);
+    # "progress": no progress in ``ClosedLoop.patience`` iterations
 
     @property
     def done(self) -> bool:
@@ -194,11 +198,12 @@ class ClosedLoop:
     """
 
     def __init__(self, plant: Plant, task: Task, config: MPPIConfig, *, max_iterations: int = DEFAULT_MAX_ITERATIONS,
-                 controller: ControllerFactory | None = None) -> None:  # fmt: skip
+                 controller: ControllerFactory | None = None, patience: int = 0) -> None:  # fmt: skip
         self.plant = plant
         self.task = task
         self.config = config
         self.max_iterations = int(max_iterations)
+        self.patience = int(patience)
         self.controller = (controller or mppi_controller)(plant, task, config)
         self.iteration = 0
         self._history: list[tuple[float, str]] = []  # per iteration: (largest error m, the limit it was near or "")
@@ -206,7 +211,8 @@ class ClosedLoop:
 
     @classmethod
     def from_settings(cls, plant: Plant, task: Task, settings: LoopSettings, controller=None) -> ClosedLoop:
-        return cls(plant, task, settings.mppi, max_iterations=settings.run.max_iterations, controller=controller)
+        return cls(plant, task, settings.mppi, max_iterations=settings.run.max_iterations, controller=controller,
+                   patience=settings.run.patience)  # fmt: skip
 
     def measure(self, command: np.ndarray | None = None, iteration_s: float = math.nan) -> LoopStep:
         """The loop's state now (no iteration)."""
@@ -232,6 +238,10 @@ class ClosedLoop:
         elif np.isfinite(self.task.force_limit) and diag.max_force >= STALL_NEAR * self.task.force_limit:
             near = "force"
         self._history.append((error, near))
+        p = self.patience
+        if p and len(self._history) > p and min(e for e, _ in self._history[-p:]) > (
+                min(e for e, _ in self._history[:-p]) - STALL_PROGRESS):  # fmt: skip
+            return "progress"
         if len(self._history) <= STALL_WINDOW:
             return ""
         before = min(e for e, _ in self._history[:-STALL_WINDOW])

@@ -14,7 +14,7 @@ from control.feasibility import check_feasible
 from control.grasp import GraspConfig, GraspSelector
 from control.identify import IdentifyConfig, as_known, with_inclusion
 from control.identify_loop import IdentifyingController, identifying_controller
-from control.loop import STALL_WINDOW, TASK_SETTINGS, ClosedLoop, LoopSettings, RunConfig
+from control.loop import STALL_PROGRESS, STALL_WINDOW, TASK_SETTINGS, ClosedLoop, LoopSettings, RunConfig
 from control.mppi import MPPIConfig
 from control.plant import Plant, PlantConfig
 from control.reach_check import ReachVerdict, check_reach, verdict_of
@@ -316,6 +316,10 @@ def run_scenario(
     it, success = step.iteration, step.converged
     if success and not message:
         message = f"every target within {task.tolerance * 1e3:g} mm after {it} iterations"
+    elif step.stalled == "progress" and not message:
+        final = np.round(errors[-1] * 1e3, 2).tolist()
+        message = (f"stalled: no target came {STALL_PROGRESS * 1e3:g} mm closer in {loop.patience} iterations (run."
+                   f"patience), errors {final} mm after {it} iterations")  # fmt: skip
     elif step.stalled and not message:
         final = np.round(errors[-1] * 1e3, 2).tolist()
         limit = {"strain": f"strain limit {task.strain_limit:g}", "force": f"force limit {task.force_limit:g} N",

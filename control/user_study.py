@@ -31,6 +31,7 @@ ORACLE_PAIRS = 6
 ORACLE_RADIUS = 0.06  # m
 LIVER_SAFETY = {"strain_limit": 0.2, "force_limit_n": 8.0}  # the shipped liver scenarios' limits
 MAX_ITERATIONS = 60  # per run: a user-like task reached in the study takes 5 to 30 (the runner's default is 200)
+PATIENCE = 15  # a run whose error has not come 0.5 mm closer in this many iterations ends (run.patience)
 
 
 def fine_name(scene: str) -> str:
@@ -78,7 +79,7 @@ def study_runs(scene: str, count: int, seed: int, distribution: str = "up60",
     for k, task in enumerate(user_tasks(name, count, seed, distribution)):
         task = {**task, **task_safety(name)}
         label = f"{distribution}-s{seed}-t{k:03d}"
-        run = {"device": device, "max_iterations": MAX_ITERATIONS}
+        run = {"device": device, "max_iterations": MAX_ITERATIONS, "patience": PATIENCE}
         base = {"run": run}
         cases: list[tuple[str, dict, dict, dict]] = []
         if "preselected" in strategies:

@@ -99,8 +99,10 @@ class Scene:
         return sel if len(sel) else cand[[int(np.argmin(d))]]
 
     def distance_to_tissue(self, point: np.ndarray) -> float:
-        """m from ``point`` to the nearest surface node."""
-        return float(np.linalg.norm(self.mesh.nodes[self._surface_nodes] - point, axis=1).min())
+        """m from ``point`` to the nearest surface node or display-surface vertex (a point the user sees on the
+        tissue, where grasp selection's candidates lie, is on it)."""
+        d_nodes = np.linalg.norm(self.mesh.nodes[self._surface_nodes] - point, axis=1).min()
+        return float(min(d_nodes, np.linalg.norm(np.asarray(self.surface_vertices) - point, axis=1).min()))
 
     def with_grippers(self, points: np.ndarray) -> Scene:
         """A copy whose grippers grasp at ``points`` (G, 3) m."""

@@ -108,17 +108,20 @@ def test_run_command_reports_bad_scenario(tmp_path, capsys):
 
 def test_unreachable_goal_ends_with_message():
     data = dict(SMALL, targets=[{"point": [0.035, 0.005, 0.0], "goal_offset_mm": [-40.0, 0.0, 0.0]}],
-                run={"max_iterations": 3})  # fmt: skip
+                run={"max_iterations": 3, "check_reach": False})  # fmt: skip
     r = run_scenario(parse_scenario(data))
     assert not r.success and r.iterations == 3
     assert "max_iterations = 3 reached" in r.message
+    refused = run_scenario(parse_scenario(dict(data, run={"max_iterations": 3})))  # the reach check is on by default
+    assert refused.iterations == 0 and refused.refused and "out of reach" in refused.message
 
 
 def test_goal_beyond_the_strain_limit_stalls_early_with_message():
     """A goal the plant cannot reach within its strain limit ends once the loop is held at the limit without
     progress (``STALL_WINDOW`` iterations), long before the iteration limit, with a message naming the limit."""
     data = dict(SMALL, targets=[{"point": [0.035, 0.005, 0.0], "goal_offset_mm": [-40.0, 0.0, 0.0]}],
-                safety={"strain_limit": 0.05}, run={"max_iterations": 300, "seed": 1})  # fmt: skip
+                safety={"strain_limit": 0.05},
+                run={"max_iterations": 300, "seed": 1, "check_reach": False})  # fmt: skip
     r = run_scenario(parse_scenario(data))
     assert not r.success
     assert STALL_WINDOW < r.iterations < 300
@@ -126,6 +129,19 @@ def test_goal_beyond_the_strain_limit_stalls_early_with_message():
     strain = np.asarray(r.strain)
     assert np.all(strain[-STALL_WINDOW:] >= 0.9 * 0.05)  # held at the limit ...
     assert np.asarray(r.error_mm)[-1, 0] > 20.0  # ... far from the goal
+
+
+def test_a_run_without_progress_ends_after_its_patience():
+    """run.patience: a run whose largest error has not come 0.5 mm closer in that many iterations ends there, with a
+    message that says so (held at the strain limit it would go on for STALL_WINDOW iterations first)."""
+    data = dict(SMALL, targets=[{"point": [0.035, 0.005, 0.0], "goal_offset_mm": [-40.0, 0.0, 0.0]}],
+                safety={"strain_limit": 0.05},
+                run={"max_iterations": 300, "seed": 1, "check_reach": False, "patience": 6})  # fmt: skip
+    r = run_scenario(parse_scenario(data))
+    assert not r.success and r.iterations < STALL_WINDOW
+    assert "no target came 0.5 mm closer in 6 iterations (run.patience)" in r.message
+    err = np.asarray(r.error_mm)[:, 0]
+    assert err[-7:].min() > err[:-6].min() - 0.5  # indeed no progress over the last 6
 
 
 def test_plant_blow_up_is_detected(monkeypatch):

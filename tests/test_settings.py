@@ -24,7 +24,7 @@ def test_schema_is_the_config_fields_with_a_section():
                        "noise_beta", "rate_limit_mm", "adaptive_temperature", "zero_sample"},
         "cost": {"tracking", "terminal", "control_rate", "smoothness", "strain", "force"},
         "safety": {"strain_limit", "jaw_strain_limit", "force_limit_n"},
-        "run": {"tolerance_mm", "max_iterations", "seed", "device", "check_reach"},
+        "run": {"tolerance_mm", "max_iterations", "seed", "device", "check_reach", "patience"},
         "identification": {"enabled", "substeps", "iterations", "position_noise_mm", "force_noise", "force_noise_rel",
                            "prior_std", "process_std", "fd_step", "gauss_newton_iterations", "probe_copies",
                            "probe_step", "step_limit", "factor_range", "observe"},
