@@ -10,7 +10,8 @@ run's extra setup on a fresh worker (kernel loading), Ray's own start, the time 
 latency per run beyond the worker's time; writing the summary and plots at the end), and whether the records are
 the same runs to the bit as the first count's (less the timing). Counts run earlier into the same OUT are kept, and
 ``--time-limit-s`` stops a count's sweep (Ctrl-C: its finished runs kept) so that the same command in a later call
-goes on with the rest (the table sums a count's calls); --report rebuilds the table from OUT alone.
+goes on with the rest (the table sums a count's calls; the runs in flight at the limit are dropped, their time
+counted); --report rebuilds the table from OUT alone.
 
     python -m bench.sweep_scaling --workers 1 2 4 8                       # a host with 8 GPUs
     python -m bench.sweep_scaling --workers 1 2 --gpus-per-run 0.5        # one GPU, two workers sharing it
@@ -178,7 +179,10 @@ def main(argv: list[str] | None = None) -> None:
             run_count(a, n, a.out)
     rows = [r for r in (row(a.out, n) for n in a.workers) if r is not None]
     if not rows:
-        raise SystemExit("error: no worker count has results in " + str(a.out))
+        if a.report:
+            raise SystemExit(f"error: no worker count has results in {a.out}")
+        print(f"no worker count has finished runs in {a.out} yet: the same command again goes on")
+        return
     smi = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
                          text=True) if a.device.startswith("cuda") else None  # fmt: skip
     cards = (
