@@ -329,6 +329,7 @@ def run_sweep(runs: Sequence[SweepRun], out_dir: Path, *, resume: bool = False,
         info = engine(todo, on_record, log) if todo else info
     except KeyboardInterrupt:
         complete = False
+        info = getattr(engine, "info", None) or info  # what the engine did before the stop (Ray: its workers)
     elapsed = time.perf_counter() - t0
     records = {r.key: new.get(r.key, taken.get(r.key)) for r in runs if r.key in new or r.key in taken}
     complete = complete and len(records) == len(runs)  # every run has its record ("failed" ones too)
