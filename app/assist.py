@@ -48,7 +48,7 @@ def suggest_grasps(plant: Plant, task: Task, settings: LoopSettings, identifier:
     ranked = sel.select()
     secs = time.perf_counter() - t0
     view = GraspView(
-        version=version, points=np.stack([r.points for r in ranked]), scores=np.array([r.score for r in ranked]),
+        version=version, points=tuple(r.points for r in ranked), scores=np.array([r.score for r in ranked]),
         reached=np.array([r.reached for r in ranked]), peak_strain=np.array([r.peak_strain for r in ranked]),
         current=np.array([r.preselected for r in ranked]), seconds=secs,
     )  # fmt: skip

@@ -253,7 +253,7 @@ class Session:
             tol_mm = self.settings.get("task", "tolerance") * 1e3
             if snap is not None and len(snap.errors_mm) == len(self._targets) and np.all(snap.errors_mm < tol_mm):
                 return False, (f"every target is already within {tol_mm:g} mm of its goal: move a goal first (drag "
-                               "its red gizmo or type Goal (mm))")  # fmt: skip
+                               "its gizmo or type Goal (mm))")  # fmt: skip
             self._mode = "autonomy"
             self._success = None
             self._message = "autonomy running"
@@ -483,7 +483,7 @@ class Session:
                 "did not start. Suggesting grasps for these goals: take one (click a sphere, or Use best grasp), "
                 "then Start autonomy.")  # fmt: skip
         with self._lock:
-            self._mode, self._success, self._message = "idle", False, text
+            self._mode, self._success, self._message, self._iteration = "idle", False, text, 0
             self._note("Goal out of reach", text, "warning")
             self._dirty = True
         self._suggest_grasps()

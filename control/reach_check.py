@@ -131,6 +131,12 @@ def sphere_directions(count: int = 26, upper_only: bool = False) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
+def circle_directions(count: int = 16) -> np.ndarray:
+    """(K, 3) unit vectors spread over the xy plane (a planar scene's)."""
+    phi = 2.0 * np.pi * np.arange(count) / count
+    return np.stack([np.cos(phi), np.sin(phi), np.zeros(count)], axis=1)
+
+
 @dataclass
 class ReachRegion:
     """How far target ``target`` goes from ``origin`` along each of ``directions`` (K, 3) with the grasp
@@ -148,10 +154,13 @@ class ReachRegion:
     @classmethod
     def compute(cls, selector: GraspSelector, target: int = 0, points: np.ndarray | None = None,
                 directions: np.ndarray | None = None) -> ReachRegion:  # fmt: skip
-        """Drive ``target`` of the selector's task along each direction (the other targets held at their goals)."""
+        """Drive ``target`` of the selector's task along each direction (default: 26 over the sphere, 16 in the plane
+        on a planar scene; the other targets held at their goals)."""
         t0 = time.perf_counter()
         pts = selector.preselected if points is None else np.asarray(points, float).reshape(-1, 3)
-        dirs = sphere_directions() if directions is None else np.asarray(directions, float)
+        if directions is None:
+            directions = circle_directions() if selector.scene.planar else sphere_directions()
+        dirs = np.asarray(directions, float)
         dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         origin = selector.start_points()[target]
         goals = np.tile(selector.task.goals, (len(dirs), 1, 1))

@@ -51,11 +51,11 @@ def _settings(rate_limit_mm=2.5, tolerance_mm=2.5, max_iterations=200) -> LoopSe
     return s.with_value("run", "max_iterations", max_iterations)
 
 
-def _make(log=None, plant_factory=unsettled_plant, **settings):
+def _make(log=None, plant_factory=unsettled_plant, check_reach=False, **settings):
     log = [] if log is None else log
     factory = lambda plant, task, config: FakeController(plant, task, config, log)
     s = Session("patch", settings=_settings(**settings), controller_factory=factory, plant_factory=plant_factory,
-                realtime=False)  # fmt: skip
+                realtime=False, check_reach=check_reach)  # fmt: skip
     return s, log
 
 
@@ -340,7 +340,7 @@ def test_autonomy_refused_while_every_target_is_on_its_goal():
     s, _ = _make()
     s.step_once()
     ok, msg = s.add_target_vertex(_free_top_vertex(s, [0.03, 0.0]))
-    assert ok and "starts on it" in msg
+    assert ok and "starts there" in msg
     s.step_once()
     ok, msg = s.start_autonomy()
     assert not ok and "already within 2.5 mm" in msg and s.mode == "idle"
@@ -368,27 +368,37 @@ def test_plot_clock_starts_at_autonomy_start():
     assert snap.history_t[0] == pytest.approx(s.plant.dt) and len(snap.history_t) == 1
 
 
-def test_reach_warning_checks_the_goals_this_run_starts_with():
-    """The reach probe drives toward the goal of the run being started, also when the closed loop of an earlier run
-    is reused (a moved goal does not rebuild it)."""
-    s, _ = _make(rate_limit_mm=2.0, tolerance_mm=1.0)
-    s.update_setting("task", "strain_limit", 0.05)
+def test_goal_marks_and_the_reach_check_before_autonomy():
+    """While the tissue rests the session computes the target's reachable region (app/reach_view.py): the goal's mark
+    is "in" near the target and "out" beyond the strain limit. Start autonomy on a goal out of reach is refused with
+    the limit named, and grasps are suggested for it; a goal in reach starts as before."""
+    s, _ = _make(rate_limit_mm=2.0, tolerance_mm=1.0, check_reach=True)
+    s.update_setting("task", "strain_limit", 0.1)
     s.step_once()
     v = _free_top_vertex(s, [0.03, 0.0])
     s.add_target_vertex(v)
-    s.set_goal(0, s.snapshot.surface[v] + [0.003, 0.0, 0.0])  # near: in reach
-    s.step_once()
+    s.set_goal(0, s.snapshot.surface[v] + [0.0025, 0.0, 0.0])  # near: in reach
+    for _ in range(50):  # the tissue settles, then the region is computed
+        if s.step_once().goal_marks != ("",):
+            break
+    assert s.snapshot.goal_marks == ("in",)
     assert s.start_autonomy()[0]
     for _ in range(30):
         if s.step_once().mode != "autonomy":
             break
-    assert s.snapshot.success and not any("out of reach" in n[1] for n in s.notifications_since(0))
-    s.set_goal(0, s.snapshot.surface[v] + [0.0, 0.04, 0.0])  # 40 mm: the strain limit 0.05 stops the probe
-    s.step_once()
+    assert s.snapshot.success and not any(n[1] == "Goal out of reach" for n in s.notifications_since(0))
+    s.set_goal(0, s.snapshot.surface[v] + [0.0, 0.04, 0.0])  # 40 mm: the strain limit 0.1 stops it
+    for _ in range(50):  # the run moved the tissue: its region is computed again once it rests
+        if s.step_once().goal_marks == ("out",):
+            break
+    assert s.snapshot.goal_marks == ("out",)
     assert s.start_autonomy()[0]
-    s.step_once()
-    warnings = [n for n in s.notifications_since(0) if n[1] == "Goal may be out of reach"]
-    assert len(warnings) == 1 and "strain limit" in warnings[0][2] and "40 mm" in warnings[0][2]
+    snap = s.step_once()
+    assert snap.mode == "idle" and snap.success is False and snap.iteration == 0
+    refused = [n for n in s.notifications_since(0) if n[1] == "Goal out of reach"]
+    assert len(refused) == 1 and "tissue strain limit" in refused[0][2] and "did not start" in refused[0][2]
+    assert snap.grasps is not None and len(snap.grasps.points) > 1  # the suggestions for this goal
+    assert any(n[1] in ("Grasps suggested", "Cannot suggest a grasp") for n in s.notifications_since(0))
 
 
 def _running(s, goal_offset=(0.04, 0.0, 0.0)):
@@ -483,12 +493,13 @@ def test_session_logic_on_the_device_with_the_real_controller(device):
         snap = s.step_once()
     np.testing.assert_allclose(snap.grippers[0], g0 + [0.0, 0.0, 2.2 * rate], atol=1e-6)
     s.release_gripper(0)
-    # a target near the grasp with its goal 14 mm up and back; hand-over from the lifted state (no reset)
+    # a target near the grasp with its goal 8.5 mm up and back (in reach: the reach check lets it start); hand-over
+    # from the lifted state (no reset)
     V = s.scene.surface_vertices
     v = int(np.argmin(np.linalg.norm(V - (s.scene.gripper_points[0] + [-0.012, 0.0, 0.0]), axis=1)))
     assert s.add_target_vertex(v)[0]
     s.step_once()
-    s.set_goal(0, s.snapshot.targets[0] + [0.0, 0.01, 0.01])
+    s.set_goal(0, s.snapshot.targets[0] + [0.0, 0.006, 0.006])
     start = s.step_once().errors_mm[0]
     lifted = s.plant.gripper_positions()
     assert s.start_autonomy()[0]
