@@ -49,14 +49,14 @@ def suggest_grasps(plant: Plant, task: Task, settings: LoopSettings, identifier:
     secs = time.perf_counter() - t0
     view = GraspView(
         version=version, points=tuple(r.points for r in ranked), scores=np.array([r.score for r in ranked]),
-        reached=np.array([r.reached for r in ranked]), peak_strain=np.array([r.peak_strain for r in ranked]),
+        reached=np.array([r.accepted for r in ranked]), peak_strain=np.array([r.peak_strain for r in ranked]),
         current=np.array([r.preselected for r in ranked]), seconds=secs,
     )  # fmt: skip
     best, cur = ranked[0], next(r for r in ranked if r.preselected)
     pos = int(np.flatnonzero(view.current)[0]) + 1
-    short = "reaches the goal" if best.reached else f"{best.final_error.max() * 1e3:.1f} mm short"
+    short = "reaches the goal" if best.accepted else f"{best.final_error.max() * 1e3:.1f} mm short"
     text = (f"{len(ranked)} grasps scored in {secs:.1f} s. Best: {short}, peak strain {best.peak_strain:.3f}; the "
-            f"current grasp ranks #{pos} ({'reaches' if cur.reached else 'does not reach'}, strain "
+            f"current grasp ranks #{pos} ({'reaches' if cur.accepted else 'does not reach'}, strain "
             f"{cur.peak_strain:.3f}). Click a sphere (or Use best grasp) to take it.")  # fmt: skip
     return view, text
 

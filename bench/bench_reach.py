@@ -4,7 +4,7 @@
 
 For each task (``control.user_tasks``) from the settled plant: the reach check of the scene's grasp
 (``check_reach``: one copy planned at the plant's solver settings), the target's reachable region (``ReachRegion``:
-26 directions, the goal marker's colour in the app) and the grasp choice (``GraspSelector.select``, with a second
+14 directions, the goal marker's colour in the app) and the grasp choice (``GraspSelector.select``, with a second
 gripper where one does not reach), each timed in wall seconds after a warm-up task (Warp's kernel loads and, on
 CUDA, the graphs' first capture, reported apart). Prints one row per task and the medians.
 """

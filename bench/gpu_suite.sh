@@ -25,6 +25,12 @@
 #   app        (on request) the web app on CUDA: mesh updates/s, memory over APP_MIN minutes (needs viser: .whl_app)
 #                                                                                                   -> app_cuda
 #   experiment (on request) the paper's protocol on CUDA (the patch with the paper's 50 seeds)      -> experiment
+#   reach      (on request) the reach check, a target's reachable region and the grasp choice on user-like
+#              tasks, timed (bench_reach)                                                           -> reach_and_choice
+#   user_study (on request) the user-like task study on CUDA, liver-fine: the preselected grasp, the project's
+#              choice, an oracle (tissue-mppi tasks --study; USER_STUDY_COUNT, USER_STUDY_PROCESSES)  -> user_study
+#   user_study_cpu (on request) the same on the coarse liver with the CPU controller, processes of one thread
+#                                                                                                   -> user_study_cpu
 #
 # Settings (environment): DEVICE (cuda), OUT (/tmp/gpu_suite), RESULTS ($OUT/results), BUDGET_S (560: every step's
 # timeout is cut from what is left of it), COMMIT (default: git's HEAD; give it where the machine's .git is stale),
@@ -223,6 +229,43 @@ step_experiment() {
       --repeats 50 --max-iterations 100 --plain-repeats 5 --rollout-sweep 300 500 700 --sweep-repeats 5 \
       --liver-repeats 5 --out-dir "$dir"
   fi
+}
+
+step_reach() {
+  if [[ $DEVICE == cpu ]]; then
+    run_step reach_and_choice "The reach check and the grasp choice on user-like tasks" 150 python3 -m bench.bench_reach \
+      --device cpu --count 1
+  else
+    run_step reach_and_choice "The reach check and the grasp choice on user-like tasks, liver-fine" 150 \
+      python3 -m bench.bench_reach --device "$DEVICE" --fine --count 6
+  fi
+}
+
+# the user-like task study (tissue-mppi tasks --study): two suites of USER_STUDY_COUNT tasks in parallel, each with
+# USER_STUDY_PROCESSES worker processes, into $RESULTS/user_study/CARD-COMMIT/<device>-<suite>/ (runs.jsonl, report.md)
+study_cmd() {  # study_cmd NAME FLAGS...: the command line of one suite
+  echo "python3 -m app.cli tasks --study --quiet --resume --out-dir $RESULTS/user_study/$CARD-$COMMIT/$*"
+}
+
+step_user_study() {  # on CUDA, the fine liver
+  local n=${USER_STUDY_COUNT:-20} p=${USER_STUDY_PROCESSES:-8} fine=--fine
+  [[ $DEVICE == cpu ]] && n=1 p=1 fine=--no-fine
+  local flags="--device $DEVICE $fine --count $n --processes $p"
+  run_step user_study "The user-like task study, $DEVICE $fine" "${USER_STUDY_S:-480}" bash -c "
+    $(study_cmd "$DEVICE-up60-s0" $flags --distribution up60 --seed 0) &
+    $(study_cmd "$DEVICE-above-s1" $flags --distribution above --seed 1) &
+    wait; cat $RESULTS/user_study/$CARD-$COMMIT/$DEVICE-*/report.md"
+}
+
+step_user_study_cpu() {  # the coarse liver with the CPU controller, processes of one CPU thread each
+  local n=${USER_STUDY_COUNT:-20} p=${USER_STUDY_PROCESSES:-7}
+  [[ $DEVICE == cpu ]] && n=1 p=1
+  local flags="--device cpu --count $n --processes $p --oracle-singles 10 --oracle-pairs 4"
+  run_step user_study_cpu "The user-like task study, the coarse liver on the CPU ($p processes of one thread per suite)" \
+    "${USER_STUDY_S:-480}" env TISSUE_MPPI_CPU_THREADS=1 bash -c "
+    $(study_cmd cpu-up60-s0 $flags --distribution up60 --seed 0) &
+    $(study_cmd cpu-above-s1 $flags --distribution above --seed 1) &
+    wait; cat $RESULTS/user_study/$CARD-$COMMIT/cpu-*/report.md"
 }
 
 # ------------------------------------------------------------------ run them

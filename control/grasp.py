@@ -43,6 +43,12 @@ from sim.types import State, make_state
 
 wp.set_module_options({"enable_backward": False})
 
+# a plan that needs more than this fraction of a limit counts as stopped by it (``GraspScore.accepted``; the reach
+# check's rule, ``control.reach_check``): the controller keeps a margin and is held near a limit
+# (``control.loop.STALL_NEAR``); on the shipped triangulation a plan at 0.92 of the strain limit was accepted at 0.95
+# and MPPI then stalled at the limit with one target 8 mm short
+ACCEPT_FRACTION = 0.9
+
 
 @dataclass(frozen=True)
 class GraspConfig:
@@ -150,6 +156,7 @@ class GraspScore:
     peak_jaw: float = 0.0
     stop: str = ""
     site_tet: int = -1
+    accepted: bool = False  # reached with every peak within ``ACCEPT_FRACTION`` of its limit (the reach check's rule)
 
     @property
     def num_grippers(self) -> int:
@@ -249,6 +256,8 @@ class GraspSelector:
         s_lim, j_lim, f_lim = task.strain_limit, task.jaw_strain_limit, task.force_limit
         safe = r.within_limits(s_lim, j_lim, f_lim)
         reached = (e < task.tolerance) & safe
+        margin = r.within_limits(*(ACCEPT_FRACTION * np.array([s_lim, j_lim, f_lim])))
+        accepted = reached & margin
         f_ref = f_lim if np.isfinite(f_lim) else max(float(r.peak_force.max()), 1e-6)
         strain = np.maximum(r.peak_strain / s_lim, r.peak_jaw / j_lim)
         score = np.maximum(e / task.tolerance, 1.0) + cfg.strain_weight * strain
@@ -257,7 +266,8 @@ class GraspSelector:
         return [GraspScore(points=sets[c], final_error=r.final_error[c], peak_strain=float(r.peak_strain[c]),
                            peak_force=float(r.peak_force[c]), reached=bool(reached[c]), score=float(score[c]),
                            displacement=r.displacement[c], preselected=self._is_preselected(sets[c]),
-                           peak_jaw=float(r.peak_jaw[c]), stop=r.stop[c], site_tet=int(r.site_tet[c]))
+                           peak_jaw=float(r.peak_jaw[c]), stop=r.stop[c], site_tet=int(r.site_tet[c]),
+                           accepted=bool(accepted[c]))
                 for c in range(len(sets))]  # fmt: skip
 
     def _is_preselected(self, points: np.ndarray) -> bool:
@@ -302,7 +312,7 @@ class GraspSelector:
                 scores += self.score(np.array(pairs))
         ranked = self._refine(sorted(scores, key=lambda s: s.score))
         coarse_s = time.perf_counter() - t0
-        if cfg.second_gripper and G == 1 and not any(s.reached for s in ranked):
+        if cfg.second_gripper and G == 1 and not any(s.accepted for s in ranked):
             pairs = self._pair_sets(ranked, cand)
             if len(pairs):
                 two = self._refine(sorted(self.score(pairs), key=lambda s: s.score), keep_preselected=False)
@@ -310,6 +320,9 @@ class GraspSelector:
                     s for s in ranked + two if not s.refined
                 ]
         ranked = self._keep_preselected(ranked)
+        # the refined sets the reach check accepts first (best score first), then the rest as ranked
+        ok = [s for s in ranked if s.refined and s.accepted]
+        ranked = ok + [s for s in ranked if all(s is not a for a in ok)]
         self.last_timing = {**self.last_timing, "select_s": time.perf_counter() - t0, "coarse_s": coarse_s,
                             "sets": len(ranked), **self._phases}  # fmt: skip
         return ranked

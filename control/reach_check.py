@@ -20,15 +20,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.grasp import GraspScore, GraspSelector
+from control.grasp import ACCEPT_FRACTION, GraspScore, GraspSelector
 from sim.scenes import Scene
 
-# a plan that needs more than this fraction of a limit counts as stopped by it: the controller keeps a margin and
-# is held near a limit (``control.loop.STALL_NEAR``); on the shipped triangulation a plan at 0.92 of the strain limit
-# was accepted at 0.95 and MPPI then stalled at the limit with one target 8 mm short
-ACCEPT_FRACTION = 0.9
 SITE_RADIUS = 0.02  # m: a peak this close to a jaw's hold region, a clamp or a tie is "next to" it
-REGION_DISTANCE = 0.045  # m: how far along each direction ``ReachRegion`` drives the target
+REGION_DISTANCE = 0.035  # m: how far along each direction ``ReachRegion`` drives the target (a user-like goal's most)
 
 LIMIT_NAMES = {"strain": "the tissue strain limit", "jaw": "the jaw strain limit", "force": "the gripper force limit",
                "workspace": "the workspace's edge", "stalled": "the tissue (the targets stop following the grippers)",
@@ -121,7 +117,7 @@ def check_reach(selector: GraspSelector, points: np.ndarray | None = None) -> Re
     return verdict_of(score, selector.scene, selector.task, time.perf_counter() - t0)
 
 
-def sphere_directions(count: int = 26, upper_only: bool = False) -> np.ndarray:
+def sphere_directions(count: int = 14, upper_only: bool = False) -> np.ndarray:
     """(K, 3) unit vectors spread over the sphere (a Fibonacci lattice; with ``upper_only`` the upper half,
     z >= -0.2)."""
     k = np.arange(count) + 0.5
@@ -154,7 +150,7 @@ class ReachRegion:
     @classmethod
     def compute(cls, selector: GraspSelector, target: int = 0, points: np.ndarray | None = None,
                 directions: np.ndarray | None = None) -> ReachRegion:  # fmt: skip
-        """Drive ``target`` of the selector's task along each direction (default: 26 over the sphere, 16 in the plane
+        """Drive ``target`` of the selector's task along each direction (default: 14 over the sphere, 16 in the plane
         on a planar scene; the other targets held at their goals)."""
         t0 = time.perf_counter()
         pts = selector.preselected if points is None else np.asarray(points, float).reshape(-1, 3)
