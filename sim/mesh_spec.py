@@ -27,7 +27,7 @@
 
     [mesh.support]               # a plane z = height_mm the tissue rests on (friction: Coulomb coefficient)
     height_mm = 0.0              # default: the mesh's lowest point; enabled = false for none
-    friction = 0.3
+    friction = 0.1
 
 Lengths are in mm (keys ``*_mm``) in the scene frame, that is after unit, up, rotation, origin and translation.
 ``parse_mesh_spec`` validates a table (``MeshSpecError``: one line naming the key and what is allowed);
@@ -82,7 +82,7 @@ class Tie:
 class Support:
     enabled: bool = True
     height: float | None = None  # m; None: the mesh's lowest point
-    friction: float = 0.3
+    friction: float = 0.1  # wet tissue surfaces slide (at 0.3 the kidney's loop stuck and slipped short of its goal)
 
 
 @dataclass(frozen=True)
@@ -307,4 +307,5 @@ def _support(t) -> Support:
     if not isinstance(enabled, bool):
         raise MeshSpecError(f"mesh.support.enabled must be true or false, got {enabled!r}")
     h = _number(t, "height_mm", "mesh.support", -1e4, 1e4, None)
-    return Support(enabled, None if h is None else h * 1e-3, _number(t, "friction", "mesh.support", 0.0, 10.0, 0.3))
+    friction = _number(t, "friction", "mesh.support", 0.0, 10.0, Support.friction)
+    return Support(enabled, None if h is None else h * 1e-3, friction)
