@@ -99,8 +99,8 @@ def run_cmd(
                 print(f"{name}: iteration {it}/{max_it}, error {err.max() * 1e3:.2f} mm, {dt:.3f} s", flush=True)
 
         try:  # the first Ctrl-C ends the run after its current iteration (complete: false), a second at once
-            result = run_scenario(sc, progress=progress, should_stop=lambda: stop.requested,
-                                  notify=None if quiet else lambda line: bar.console.print(f"{name}: {line}"))
+            notify = None if quiet else lambda line: bar.console.print(f"{name}: {line}")
+            result = run_scenario(sc, progress=progress, should_stop=lambda: stop.requested, notify=notify)
         except KeyboardInterrupt:
             bar.stop()
             return _interrupted(out, sc, done, time.perf_counter() - t0)

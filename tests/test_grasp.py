@@ -194,8 +194,16 @@ def test_a_batch_split_among_cpu_threads_scores_as_one_piece(scenario, monkeypat
 
     spec = SIDEWAYS if scenario == "sideways" else TWO_GRIPPERS
     scene, plant, task, cfg = build_scenario(parse_scenario(spec))
-    config = GraspConfig(candidates=6, local_candidates=0, refine=0, pair_top=2, substeps=2, iterations=2, plan_steps=6,
-                         second_gripper=False)
+    config = GraspConfig(
+        candidates=6,
+        local_candidates=0,
+        refine=0,
+        pair_top=2,
+        substeps=2,
+        iterations=2,
+        plan_steps=6,
+        second_gripper=False,
+    )
     sel = GraspSelector(scene, task, plant.state, config, rate_limit=cfg.rate_limit)
     sets = np.array([s.points for s in sel.select()])  # (C, G, 3), the preselected set among them
     assert len(sets) >= 5

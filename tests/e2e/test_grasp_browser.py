@@ -56,9 +56,10 @@ def test_suggest_a_grasp_accept_it_and_the_error_falls(page, waits, tmp_path):
     page.mouse.click(x, y)
     page.wait_for_function(HAS_NODE, arg="/goals/0", timeout=waits.page)
 
-    # drag the goal's +y arrow about 8 mm (the gizmo's scale is 0.1 x the tissue's size)
-    drag_goal_arrow(page, "/goals/0", 1, 0.008, 0.1 * float(np.ptp(V, axis=0).max()))
-    wait_error_above(page, 4.0, waits.page)
+    # drag the goal's +y arrow about 5 mm (the gizmo's scale is 0.1 x the tissue's size): out of the preselected
+    # grasp's reach (the tissue next to its jaw reaches the strain limit 3 mm short), in reach of a grasp on the +y side
+    drag_goal_arrow(page, "/goals/0", 1, 0.005, 0.1 * float(np.ptp(V, axis=0).max()))
+    wait_error_above(page, 3.5, waits.page)
     start_error = _errors(page)[0]
 
     # suggest: the candidates appear on the tissue; one click on the best one's sphere takes it
