@@ -51,9 +51,10 @@ class StiffnessView:
 @dataclass(frozen=True)
 class GraspView:
     """Scored grasp sets, best first (``control.grasp``): ``points`` (C,) of (G_c, 3) m (rest positions; one or two
-    grippers each: a second gripper where one does not reach), ``scores`` (C,)
-    (lower is better), ``reached`` (C,) bool (the short plan got every target within tolerance, within the
-    limits with the reach check's margin: ``GraspScore.accepted``), ``peak_strain`` (C,), ``current`` (C,) bool: the grasp held now; ``seconds`` the selection took."""
+    grippers each: a second gripper where one does not reach), ``scores`` (C,) (lower is better), ``reached`` (C,)
+    bool (the short plan got every target within tolerance, within the limits with the reach check's margin:
+    ``GraspScore.accepted``), ``peak_strain`` (C,), ``current`` (C,) bool: the grasp held now; ``seconds`` the
+    selection took."""
 
     version: int
     points: tuple
