@@ -60,7 +60,7 @@ def card_name(device: str) -> str:
     return next((k for k in ("h100", "h200", "a100", "l40s", "l4") if k in name), name.replace(" ", "_"))
 
 
-def one(label: str, runs, engine, ref: dict | None, out_root: Path) -> dict:
+def one(label: str, runs, engine, ref: dict | None, out_root: Path, base_setup: dict | None = None) -> dict:
     """Run ``runs`` with ``engine`` into a fresh folder; the configuration's numbers."""
     out = Path(tempfile.mkdtemp(prefix="sweep-", dir=out_root))
     t0 = time.perf_counter()
@@ -69,15 +69,12 @@ def one(label: str, runs, engine, ref: dict | None, out_root: Path) -> dict:
     info = getattr(engine, "info", {}) or outcome.engine
     records = outcome.records
     run_s = [r["run_s"] for r in records.values()]
-    first_extra = []
-    by_worker: dict[str, list[dict]] = {}
-    for r in records.values():
-        by_worker.setdefault(r["worker"], []).append(r)
-    for recs in by_worker.values():
-        if len(recs) > 1:
-            rest = statistics.median(r["result"]["setup_time_s"] for r in recs[1:] if "result" in r)
-            if "result" in recs[0]:
-                first_extra.append(recs[0]["result"]["setup_time_s"] - rest)
+    first_extra = []  # a fresh worker's first run's setup against the same run's in process (kernels loaded there)
+    seen: set[str] = set()
+    for key, r in records.items():  # the plan's order: each worker's runs in the order it got them
+        if r["worker"] not in seen and base_setup and key in base_setup and "result" in r:
+            first_extra.append(r["result"]["setup_time_s"] - base_setup[key])
+        seen.add(r["worker"])
     same = None
     if ref is not None:
         a, b = ref, {k: strip_timing(v) for k, v in records.items()}
@@ -140,10 +137,11 @@ def main(argv: list[str] | None = None) -> None:
     root = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
     print(f"warm-up: {runs[0].label} (fills the kernel cache; not counted)", flush=True)
     run_sweep(runs[:1], root / "warm", log=lambda s: None)
-    rows, ref = [], None
+    rows, ref, base_setup = [], None, None
     if not a.no_in_process:
         rows.append(one("in process", runs, run_in_process, None, root))
         ref = {k: strip_timing(v) for k, v in rows[0]["records"].items()}
+        base_setup = {k: v["result"]["setup_time_s"] for k, v in rows[0]["records"].items() if "result" in v}
         print(table(rows, None).splitlines()[-1], flush=True)
     import ray
 
@@ -164,7 +162,7 @@ def main(argv: list[str] | None = None) -> None:
                 engine = RayEngine(workers=w, cpus_per_run=max(1, cores // w))
             threads = 1 if cuda else max(1, cores // w)
             share = f"1/{w} GPU each" if cuda else f"{threads} CPU thread{'s' if threads > 1 else ''} each"
-            rows.append(one(f"Ray, {w} worker{'s' if w > 1 else ''} ({share})", runs, engine, ref, root))
+            rows.append(one(f"Ray, {w} worker{'s' if w > 1 else ''} ({share})", runs, engine, ref, root, base_setup))
             rows[-1]["workers"], rows[-1]["threads"] = w, threads
             print(table(rows, None).splitlines()[-1], flush=True)
     finally:
@@ -195,8 +193,8 @@ def main(argv: list[str] | None = None) -> None:
         "Loop s: the configuration's runs from the start of the sweep to its last record (Ray: the workers' creation "
         "and start included, Ray's own start not). Mean run s: a run's time on its worker (setup and closed loop). "
         "Worker start: creation until it answered (process, imports, Warp's init). First run's extra setup: a fresh "
-        "worker's first run's setup minus its later runs' (kernel loading). Driver latency: from handing a run over "
-        "to its record, less the worker's time.",
+        "worker's first run's setup minus the same run's in process (its kernels loaded there by the warm-up). "
+        "Driver latency: from handing a run over to its record, less the worker's time.",
     ]) + "\n"  # fmt: skip
     out = a.out or Path("bench/results/sweep_throughput") / f"{card}-{commit.replace('+changes', '')}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
