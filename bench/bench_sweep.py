@@ -122,6 +122,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-in-process", action="store_true", help="Ray only (no in-process baseline, no overhead)")
     p.add_argument("--deadline-s", type=float, default=None, help="start no configuration after this many seconds "
                    "(default: none on the CPU, 180 on CUDA); the table says which were skipped")  # fmt: skip
+    p.add_argument(
+        "--commit",
+        default=None,
+        help="the code's commit for the table (default: git's; give it where the copy has no git metadata)",
+    )
     p.add_argument("--out", type=Path, default=None, help="the table (default bench/results/sweep_throughput/"
                    "<card>-<commit>.md)")  # fmt: skip
     a = p.parse_args(argv)
@@ -175,7 +180,7 @@ def main(argv: list[str] | None = None) -> None:
         overhead = {"per_run_s": per_run, "fraction": per_run / base["run_s_mean"], "run_s": base["run_s_mean"],
                     "latency_s": med(one_worker["latency_s"]), "threads": one_worker["threads"]}  # fmt: skip
     load1 = os.getloadavg()
-    commit = code_commit()
+    commit = a.commit or code_commit()
     card = card_name(a.device)
     command = "python -m bench.bench_sweep " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
     text = "\n".join([
