@@ -30,6 +30,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -196,12 +197,12 @@ class Soak:
         self.set_goal(page, goal_mm, current)
         t_set = self.now()
         rec = {"goal": label, "goal_mm": [round(float(x), 2) for x in goal_mm], "t_set_s": round(t_set, 1),
-               "outcome": None, "after_s": None, "reason": "", "notes": []}  # fmt: skip
+               "outcome": None, "after_s": None, "reason": "", "notes": [], "error_mm_at_set": None,
+               "error_mm_min": None}  # fmt: skip
         running_seen = pressed = False
         last = None
         t_end = time.monotonic() + seconds
         while time.monotonic() < t_end:
-            self.sample_if_due()
             st = status_of(page.inner_text("body"))
             for note in self.poll_notes(page):
                 rec["notes"].append(" ".join(note.split()))
@@ -209,6 +210,10 @@ class Soak:
                     rec.update(outcome="refused", after_s=round(self.now() - t_set, 1), reason=" ".join(note.split()))
             if st is not None:
                 last = st
+                err = max(st["errors_mm"]) if st["errors_mm"] else None
+                if err is not None:
+                    rec["error_mm_at_set"] = err if rec["error_mm_at_set"] is None else rec["error_mm_at_set"]
+                    rec["error_mm_min"] = err if rec["error_mm_min"] is None else min(rec["error_mm_min"], err)
                 if st["mode"] == "autonomy":
                     running_seen = True
                 elif st["mode"] == "idle" and rec["outcome"] is None:
@@ -225,14 +230,17 @@ class Soak:
             rec.update(outcome="not reached", after_s=round(self.now() - t_set, 1),
                        reason=f"next goal came: mode {last['mode'] if last else '?'}, error {errs} mm")  # fmt: skip
         self.goals.append(rec)
-        print(f"[{self.now():6.0f} s] goal {label} {rec['goal_mm']} mm: {rec['outcome']} after {rec['after_s']} s "
-              f"({rec['reason'][:110]})", flush=True)  # fmt: skip
+        print(f"[{self.now():6.0f} s] goal {label} {rec['goal_mm']} mm: {rec['outcome']} after {rec['after_s']} s, "
+              f"error {rec['error_mm_at_set']} -> smallest {rec['error_mm_min']} mm ({rec['reason'][:100]})",
+              flush=True)  # fmt: skip
 
     # ------------------------------------------------------------------ samples
-    def sample_if_due(self, force: bool = False) -> None:
-        if not force and self.samples and self.now() - self.samples[-1]["t_s"] < self.args.sample_s:
-            return
-        self.samples.append({"t_s": round(self.now(), 1), "rss_mib": round(rss_mib(self.proc.pid), 1)})
+    def sample(self) -> None:
+        """The server's resident memory every ``--sample-s`` on a thread of its own (a slow page delays nothing)."""
+        while not self._stop.wait(self.args.sample_s):
+            if self.proc.poll() is not None:
+                return
+            self.samples.append({"t_s": round(self.now(), 1), "rss_mib": round(rss_mib(self.proc.pid), 1)})
 
     def check_observers(self, observers) -> None:
         for i, page in enumerate(observers):
@@ -246,6 +254,8 @@ class Soak:
 
         a = self.args
         self.start_server()
+        self._stop = threading.Event()
+        threading.Thread(target=self.sample, daemon=True).start()
         pw = sync_playwright().start()
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
@@ -255,7 +265,6 @@ class Soak:
             op = self.open_page(op_context, "operator")
             self.reopens.append({"t_s": round(self.now(), 1), "how": self.take_control(op), "reopened": False})
             observers = [self.open_page(c, f"observer {i + 1}") for i, c in enumerate(ob_contexts)]
-            self.sample_if_due(force=True)
             g0 = self.read_goal(op)  # the scenario's goal (mm)
             d = a.step_mm
             square = [g0 + [d, 0, 0], g0 + [d, 0, d], g0 + [0, 0, d], g0]  # one coordinate changes per move
@@ -268,8 +277,9 @@ class Soak:
                     op.close()
                     t = self.now()
                     op = self.open_page(op_context, "operator")
+                    loaded = self.now() - t
                     how = self.take_control(op)
-                    self.reopens.append({"t_s": round(t, 1), "how": how, "reopened": True,
+                    self.reopens.append({"t_s": round(t, 1), "how": how, "reopened": True, "page_s": round(loaded, 1),
                                          "control_after_s": round(self.now() - t, 1)})  # fmt: skip
                     print(f"[{self.now():6.0f} s] operator tab reopened: control {how} after "
                           f"{self.now() - t:.1f} s", flush=True)  # fmt: skip
@@ -277,9 +287,9 @@ class Soak:
                     self.check_observers(observers)
                 self.run_goal(op, square[k % 4], a.goal_every_s, f"square {k % 4 + 1}")
                 k += 1
-            self.sample_if_due(force=True)
             self.check_observers(observers)
         finally:
+            self._stop.set()
             browser.close()
             pw.stop()
             self.stop_server()
@@ -345,8 +355,10 @@ def print_table(r: dict) -> None:
         if x["reopened"]:
             how[x["how"]] = how.get(x["how"], 0) + 1
     after = [x["control_after_s"] for x in r["reopens"] if x["reopened"]]
+    page = [x["page_s"] for x in r["reopens"] if x["reopened"]]
     print(f"operator tab reopened {len(after)} times: control {how}" +
-          (f", back {min(after):.1f}-{max(after):.1f} s after the close" if after else ""))  # fmt: skip
+          (f", back {min(after):.1f}-{max(after):.1f} s after the close (the page itself took "
+           f"{min(page):.1f}-{max(page):.1f} s to connect)" if after else ""))  # fmt: skip
     lines = {re.sub(r"\d+", "N", x["line"]) for x in r["observer_lines"]}
     print(f"observers' control line: {sorted(lines)}")
     print(f"load average at the end: {', '.join(f'{x:.2f}' for x in r['load_average'])}")
