@@ -267,6 +267,7 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
     gate = Gate(token, max_clients)  # checks the token and the limit before anything else
     setup = welcome = None
     mesh = mesh if mesh is not None and given(mesh) else None  # --mesh FILE --unit cm --up y ... (docs/own_organ.md)
+    own_mesh = mesh is not None
     if mesh is not None and scenario is None:
         from app.mesh_flags import mesh_scene_from_flags
 
@@ -282,6 +283,7 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
                     from app.mesh_flags import with_mesh_flags
 
                     sc = with_mesh_flags(sc, mesh)
+                own_mesh = sc.mesh is not None
             else:
                 sc = demo_scenario(device or sim.default_device())
             setup = scenario_setup(sc.with_settings(sets or {}))
@@ -303,9 +305,10 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
                           grasp=setup.grasp if setup is not None else None)  # fmt: skip
     except (ValueError, OSError) as e:
         raise SystemExit(f"error: cannot load scene {getattr(scene, 'name', scene)!r}: {e}") from None
-    from control.settle_check import check_session
+    if own_mesh:  # a user's organ that starts over its limits under gravity is refused, saying where
+        from control.settle_check import check_session
 
-    check_session(session)  # a scene from a mesh that starts over its limits under gravity is refused, saying where
+        check_session(session)
     if setup is not None:
         welcome = _add_scenario_targets(session, setup, demo=scenario is None)
         if setup.inclusion is not None:

@@ -240,7 +240,8 @@ def build_scenario(scenario: Scenario) -> tuple[Scene, Plant, Task, MPPIConfig]:
         setup, _, _ = select_grasps(setup)
     plant = setup.settings.make_plant(setup.plant_scene)
     task = setup.settings.make_task(*scenario_targets(setup, plant))
-    check_settled(plant, task)  # a [mesh] scene must start within its limits
+    if scenario.mesh is not None:  # a scenario's own organ must start within its limits
+        check_settled(plant, task)
     scene = as_known(plant.scene, setup.scene)  # no inclusion
     return scene, plant, task, setup.settings.mppi
 
@@ -277,7 +278,8 @@ def run_scenario(
         setup, grasp, verdict = select_grasps(setup)
     plant = settings.make_plant(setup.plant_scene)
     task = settings.make_task(*scenario_targets(setup, plant))
-    check_settled(plant, task)  # a [mesh] scene must start within its limits
+    if scenario.mesh is not None:  # a scenario's own organ must start within its limits
+        check_settled(plant, task)
     if settings.run.check_reach:
         if verdict is None:
             verdict = reach_verdict(setup, plant, task)

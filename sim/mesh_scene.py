@@ -212,7 +212,7 @@ def build_mesh_scene(spec: MeshSpec):
     scene = Scene(
         name=spec.scene_name, mesh=full,
         material=_material(spec), fixed=fixed_nodes, gripper_points=np.zeros((0, 3)), grasp_radius=spec.grasp_radius,
-        workspace=workspace, planar=False, support_height=float(height),
+        workspace=workspace, planar=spec.planar, support_height=float(height),
         support_friction=float(sup.friction if sup.enabled else 0.0),
         tet_stiffness_scale=np.concatenate(all_scale) if (spec.regions or spec.ties) else None,
         attachments=attachments, anchor_points=np.array(anchors).reshape(-1, 3), tissue_nodes=tissue if spec.ties
@@ -261,3 +261,31 @@ def _tie_strip(nodes: np.ndarray, tied: np.ndarray, tie: Tie, cell: float, name:
     rim = ((s_nodes[:, 0] <= lo[0] + tol) | (s_nodes[:, 0] >= hi[0] - tol) | (s_nodes[:, 1] <= lo[1] + tol)
            | (s_nodes[:, 1] >= hi[1] - tol))  # fmt: skip
     return s_nodes, s_tets, tied[inside], tet[inside], w[inside], np.flatnonzero(rim), tie.stiffness_factor
+
+
+def scene_from_description(path) -> object:
+    """The Scene of a scene description: a TOML file with a ``[mesh]`` section and, optionally, ``[[grippers]]``
+    ``point_mm = [x, y, z]`` (the scene's default grasps; a scenario's own grippers replace them). The shipped
+    ``assets/patch.toml`` is one (``sim.scenes.make_scene("patch")``)."""
+    import sys
+    from pathlib import Path
+
+    from sim.mesh_spec import parse_mesh_spec
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+    path = Path(path)
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
+    unknown = [k for k in data if k not in ("description", "mesh", "grippers")]
+    if unknown or "mesh" not in data:
+        raise MeshSpecError(f"{path.name}: a scene description has [mesh] and [[grippers]] (point_mm) only; "
+                            f"found {', '.join(unknown) or 'no [mesh]'}")  # fmt: skip
+    scene = build_mesh_scene(parse_mesh_spec(data["mesh"], path.parent))
+    points = [g.get("point_mm") for g in data.get("grippers", [])]
+    if points:
+        if not all(isinstance(p, list) and len(p) == 3 for p in points):
+            raise MeshSpecError(f"{path.name}: grippers need point_mm = [x, y, z]")
+        scene = scene.with_grippers(np.array(points, float) * 1e-3)
+    return scene

@@ -11,6 +11,8 @@
     tetrahedraliser = "auto"     # auto, grid or ftetwild (sim.tetra)
     youngs_modulus = 5000.0      # Pa;  poisson_ratio, density (kg/m^3), damping (1/s) likewise
     grasp_radius_mm = 15         # surface nodes this close to a grasp point are held by its gripper
+    workspace_mm = [x0, y0, z0, x1, y1, z1]  # the box the grippers stay in (default: the mesh's box, 3 x as wide)
+    planar = false               # true: the grippers move in the xy plane only (a sheet on its support)
 
     [[mesh.regions]]             # a part with its own stiffness: an inclusion, a capsule
     sphere_mm = [20, 0, 15, 10]
@@ -52,7 +54,7 @@ UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
 ORIGINS = ("centred", "file")
 MESH_KEYS = ("file", "name", "unit", "up", "rotation_deg", "origin", "translation_mm", "resolution_mm",
              "tetrahedraliser", "youngs_modulus", "poisson_ratio", "density", "damping", "grasp_radius_mm",
-             "workspace_mm", "regions", "fixed", "ties", "support")  # fmt: skip
+             "workspace_mm", "planar", "regions", "fixed", "ties", "support")  # fmt: skip
 REGION_KEYS = ("youngs_modulus", "stiffness_factor")
 TIE_KEYS = ("thickness_mm", "overhang_mm", "stiffness_factor")
 SUPPORT_KEYS = ("enabled", "height_mm", "friction")
@@ -105,6 +107,7 @@ class MeshSpec:
     damping: float = 10.0  # 1/s
     grasp_radius: float = 0.015  # m
     workspace: tuple[np.ndarray, np.ndarray] | None = None  # (lo (3,), hi (3,)) m
+    planar: bool = False  # the grippers move in the xy plane only (a thin sheet on its support)
     regions: tuple[StiffRegion, ...] = ()
     fixed: tuple[Region, ...] = ()
     ties: tuple[Tie, ...] = ()
@@ -146,6 +149,8 @@ class MeshSpec:
                    damping=self.damping, grasp_radius_mm=round(self.grasp_radius * 1e3, 6))  # fmt: skip
         if self.workspace is not None:
             out["workspace_mm"] = [round(float(x) * 1e3, 4) for x in np.concatenate(self.workspace)]
+        if self.planar:
+            out["planar"] = True
         if self.regions:
             out["regions"] = [{**region_to_toml(r.region), **({"youngs_modulus": r.youngs_modulus}
                                if r.youngs_modulus is not None else {"stiffness_factor": r.factor})}
@@ -257,6 +262,9 @@ def parse_mesh_spec(table, base_dir: Path | None = None) -> MeshSpec:
         if np.any(hi <= lo):
             raise MeshSpecError(f"mesh.workspace_mm = {list(ws)}: give [x0, y0, z0, x1, y1, z1] with x1 > x0, ...")
         ws = (lo, hi)
+    planar = table.get("planar", False)
+    if not isinstance(planar, bool):
+        raise MeshSpecError(f"mesh.planar must be true or false, got {planar!r}")
     e_lo, e_hi = YOUNGS_MODULUS_RANGE
     try:
         regions = tuple(_stiff_region(t, f"mesh.regions[{i}]") for i, t in enumerate(_tables(table, "regions", name)))
@@ -274,7 +282,8 @@ def parse_mesh_spec(table, base_dir: Path | None = None) -> MeshSpec:
         density=_number(table, "density", name, 1.0, 1e5, 1060.0),
         damping=_number(table, "damping", name, 0.0, 1e4, 10.0),
         grasp_radius=_number(table, "grasp_radius_mm", name, 0.1, 200.0, 15.0) * 1e-3,
-        workspace=ws, regions=regions, fixed=fixed, ties=ties, support=_support(table.get("support", {})),
+        workspace=ws, planar=planar, regions=regions, fixed=fixed, ties=ties,
+        support=_support(table.get("support", {})),
     )  # fmt: skip
 
 

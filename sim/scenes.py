@@ -192,7 +192,8 @@ def _corner_nodes(nodes: np.ndarray, corners: np.ndarray, radius: float) -> np.n
 
 
 def patch_scene() -> Scene:
-    """10 cm x 10 cm x 3 mm patch on a frictionless support, clamped at its four corners.
+    """10 cm x 10 cm x 3 mm patch on a frictionless support, clamped at its four corners. ``make_scene("patch")``
+    builds it from its description, assets/patch.toml (tests/test_scene_descriptions.py: the same model).
 
     Frame: mid-surface in the xy plane centred at the origin, corners at (+-0.05, +-0.05, 0).
     One gripper at the middle of the +x edge by default; grippers move in-plane.
@@ -379,8 +380,10 @@ def _liver_family(base: str, cell: float, name: str) -> Scene:
 def make_scene(name_or_path: str) -> Scene:
     """A scene by name (``SCENE_NAMES``), a liver scene at another resolution (``liver@12mm``,
     ``triangulation@8mm``: the tet grid spacing in mm, 3 to 50), or from a mesh file path."""
-    if name_or_path == "patch":
-        return patch_scene()
+    if name_or_path == "patch":  # described with the [mesh] keys (assets/patch.toml): the same model as patch_scene()
+        from sim.mesh_scene import scene_from_description
+
+        return scene_from_description(ASSET_DIR / "patch.toml")
     for base in ("liver", "triangulation"):
         if name_or_path == base:
             return _liver_family(base, dim.LIVER_CELL, base)
