@@ -75,6 +75,10 @@ def run_cmd(
         .with_overrides(device=device, rollouts=rollouts, horizon=horizon, seed=seed, max_iterations=max_iterations)
     )
     sc = with_mesh_flags(sc, mesh_flags)  # --mesh FILE --unit cm ...: the scenario's [mesh] replaced
+    if sc.mesh is not None and not quiet:
+        from sim.mesh_scene import mesh_report
+
+        print(mesh_report(sc.mesh), flush=True)  # what was read, its size and the tetrahedralisation's quality
     check_device(sc.device, "--device" if device else f"{sc.path or scenario}: run.device")
     max_it = int(sc.run.get("max_iterations", 200))
     columns = [

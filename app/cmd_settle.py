@@ -54,6 +54,10 @@ def settle_cmd(
     from sim.settle import settle
 
     sc = mesh_scene_from_flags(mesh_flags) if given(mesh_flags) else make_scene(scene)
+    if given(mesh_flags):
+        from sim.mesh_scene import mesh_report
+
+        print(mesh_report(sc.source), flush=True)  # what was read, its size and the tetrahedralisation's quality
     G = len(sc.gripper_points)
     if len(gripper_offset_mm) > G:
         raise SystemExit(f"error: {len(gripper_offset_mm)} gripper offsets given but scene {scene!r} has {G} grippers")

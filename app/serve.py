@@ -439,6 +439,10 @@ def serve(
     demo = f" with {DEMO_SCENARIO}'s target and goal (the paper-scale demo)" if is_demo else ""
     print(f"tissue-mppi: scene {session.scene.name}{demo} on device {session.device} "
           f"({'GPU' if session.device.startswith('cuda') else 'CPU'})", flush=True)  # fmt: skip
+    if session.scene.source is not None:  # a scene from a mesh file: what was read and the tets' quality
+        from sim.mesh_scene import mesh_report
+
+        print(f"tissue-mppi: {mesh_report(session.scene.source)}", flush=True)
     first, *others = open_urls(host, srv.get_port(), token)
     loud = "  (NO TOKEN: anyone who can reach this port can drive the app)" if warning else ""
     print(f"tissue-mppi: open {first}{loud}", flush=True)

@@ -289,3 +289,13 @@ def scene_from_description(path) -> object:
             raise MeshSpecError(f"{path.name}: grippers need point_mm = [x, y, z]")
         scene = scene.with_grippers(np.array(points, float) * 1e-3)
     return scene
+
+
+def mesh_report(spec: MeshSpec) -> str:
+    """One line on what was read and made of a ``[mesh]`` file: its format, size in the scene frame and the
+    tetrahedralisation's quality report (``sim.tetra.TetQuality``)."""
+    placed = place_mesh(spec)
+    size = np.ptp(placed.mesh.nodes, axis=0) * 1e3
+    how = f"tetrahedralised at {placed.resolution * 1e3:g} mm" if placed.resolution is not None else "its own tets"
+    return (f"mesh {spec.file.name} ({placed.source}, unit {spec.unit_text}, up {spec.up}): "
+            f"{' x '.join(f'{s:.0f}' for s in size)} mm, {how}: {placed.quality.line()}")  # fmt: skip
