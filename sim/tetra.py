@@ -5,7 +5,7 @@ Tetrahedralisers (``TETRAHEDRALISERS``); docs/own_organ.md has the measured comp
 
 - ``grid``: the project's own Kuhn grid (``sim.io.tetrahedralise_surface``): cube cells of the resolution whose
   centre is inside (winding number), boundary snapped to the surface. Measured better than fTetWild on the worst
-  dihedral angle (the quality that slows an XPBD solve) on 6 of 8 surface-resolution pairs, with fewer tets at the
+  dihedral angle (the quality that slows an XPBD solve) on 5 of 8 surface-resolution pairs, with fewer tets at the
   same resolution and in less time; needs a closed, consistently wound surface.
 - ``ftetwild``: fTetWild (Hu et al. 2020) through ``pytetwild``: robust to open, non-manifold and self-intersecting
   surfaces (it meshes the envelope of the input); target edge length = the resolution, the surface kept within
@@ -14,7 +14,7 @@ Tetrahedralisers (``TETRAHEDRALISERS``); docs/own_organ.md has the measured comp
 
 TetGen (``tetgen`` on PyPI) was measured too and not taken: on the same surfaces, simplified to the resolution,
 its worst dihedral angles were 0.1 to 1.5 degrees (boundary slivers that ``mindihedral`` did not remove) with 1.1 to
-11 times fTetWild's tets, and its mesher is AGPL-licensed. gmsh's wheel (40 MB, GPL) did not load here without its
+9 times fTetWild's tets, and its mesher is AGPL-licensed. gmsh's wheel (40 MB, GPL) did not load here without its
 shared library; it was not measured. pytetwild is pinned below 0.3: from 0.3 on it imports pyvista (and VTK) on
 import.
 
