@@ -178,3 +178,25 @@ def test_cli_prints_one_line_and_nothing_else(tmp_path):
     assert out.stdout == ""
     lines = [line for line in out.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and "organ.vtk" in lines[0], out.stderr
+
+
+# ---------------------------------------------------------------------------------------------------- tetrahedralisers
+def test_tetrahedralisers_and_their_quality_report():
+    from sim.tetra import dihedral_angles, quality, tetrahedralise
+
+    nodes, tets = grid_tet_mesh((1, 1, 1), np.zeros(3), np.ones(3))
+    np.testing.assert_allclose([dihedral_angles(nodes, tets).min(), dihedral_angles(nodes, tets).max()], [45, 90])
+    q = quality(nodes, tets, 1.0)
+    assert (q.elements, q.nodes) == (6, 8) and q.volume_error == pytest.approx(0.0, abs=1e-12)
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
+    for method in ("grid", "ftetwild"):
+        mesh, q = tetrahedralise(ball.vertices, ball.faces, 0.012, method, "ball")
+        assert q.method == method and q.elements == len(mesh.tets) > 100
+        assert np.all(signed_volumes(mesh.nodes, mesh.tets) > 0)
+        assert abs(q.volume_error) < 0.05 and q.worst_dihedral_deg > 5.0
+        np.testing.assert_allclose(mesh.surface_vertices, ball.vertices)  # the input surface is the display surface
+    opened = trimesh.Trimesh(ball.vertices, ball.faces[:-3], process=False)  # three faces missing: not watertight
+    mesh, q = tetrahedralise(opened.vertices, opened.faces, 0.012, "auto", "holed")
+    assert q.method == "ftetwild" and len(mesh.tets) > 100  # the grid refuses it; fTetWild meshes its envelope
+    with pytest.raises(MeshError, match="holed is not watertight"):
+        tetrahedralise(opened.vertices, opened.faces, 0.012, "grid", "holed")
