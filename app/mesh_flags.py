@@ -16,7 +16,7 @@ import tyro
 
 @dataclass(frozen=True)
 class MeshFlags:
-    """A user's organ mesh and how to read it (the ``[mesh]`` keys of a scenario)."""
+    """A user's organ mesh and how to read it (the [mesh] keys of a scenario; docs/own_organ.md)."""
 
     mesh: Path | None = None
     """an organ mesh file (.msh gmsh 1/2.2/4, .vtk, .vtu, .obj, .stl, .ply, .off): the scene (or the scenario's
