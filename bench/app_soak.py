@@ -3,10 +3,11 @@
 Serves the app as a user would (``tissue-mppi serve --host 127.0.0.1 --token ...`` in a subprocess, its output in a
 log; default: the paper-scale liver demo) and drives it from headless Chromium (Playwright): an operator tab that
 takes control and starts autonomy, and ``--observers`` observer tabs in browsers of their own. Every
-``--goal-every-s`` the operator types a new goal into "Goal, absolute (mm)" (one coordinate at a time, round a square
-of side ``--step-mm`` beside the scenario's goal) and presses Start autonomy if the last run has ended; every
-``--reopen-every-s`` it closes its tab and opens a new one in its browser, which gets control back (its browser's
-seat) or takes it. The first goal (the scenario's, ``--lead-in-s`` at most) is the demo's approach.
+``--goal-every-s`` the operator types a new goal into "Goal, absolute (mm)" and presses Start autonomy if the last run
+has ended: first the scenario's own goal (for ``--lead-in-s``: the demo's approach), then round a square of side
+``--step-mm`` (up and back) from where the target got to, one coordinate per move. Every ``--reopen-every-s`` it
+closes its tab and opens a new one in its browser, which gets control back (its browser's seat) or takes it once
+the closed tab's control is free.
 
 Recorded: the server's resident memory (/proc/PID/status VmRSS) every ``--sample-s``; every goal's outcome as the app
 reports it on the status line and in its notifications (reached, refused with the reason the app gives, or not
@@ -15,7 +16,7 @@ tab's control line said; tracebacks in the server's log and errors in the pages.
 (and ``--out``: JSON).
 
     python -m bench.app_soak --minutes 30 --out bench/results/app_soak_cpu_30min.json
-    python -m bench.app_soak --minutes 4 --lead-in-s 60                                 # a short check
+    python -m bench.app_soak --minutes 4                                                # a short check
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ GOAL_INPUTS = """(label) => {
 # a notification saying autonomy will not start for this goal (a warning that it "may be out of reach" is only noted:
 # autonomy runs anyway, and its end is the outcome)
 REFUSED = re.compile(r"Cannot start|refus|not reachable", re.I)
+TARGET_POSITION = """() => { const o = window.__viserMutable && window.__viserMutable.nodeRefFromName['/targets/0'];
+  return o ? [o.position.x, o.position.y, o.position.z] : null; }"""
 NOTIFICATIONS = """() => [...document.querySelectorAll('.mantine-Notification-root')].map(n => n.innerText.trim())"""
 
 
@@ -163,6 +166,13 @@ class Soak:
             time.sleep(0.25)
         raise RuntimeError(f"the operator's tab did not get control within {PAGE_TIMEOUT_MS / 1e3:.0f} s")
 
+    def target_mm(self, page) -> np.ndarray:
+        """Where target 1 is now (mm, scene frame), from the page's scene."""
+        p = page.evaluate(TARGET_POSITION)
+        if p is None:
+            raise RuntimeError("the page shows no target (the soak needs a scenario with one)")
+        return np.asarray(p, float) * 1e3
+
     def goal_inputs(self, page) -> list:
         ids = page.evaluate(GOAL_INPUTS, GOAL_LABEL)
         if not ids or None in ids:
@@ -266,9 +276,12 @@ class Soak:
             self.reopens.append({"t_s": round(self.now(), 1), "how": self.take_control(op), "reopened": False})
             observers = [self.open_page(c, f"observer {i + 1}") for i, c in enumerate(ob_contexts)]
             g0 = self.read_goal(op)  # the scenario's goal (mm)
-            d = a.step_mm
-            square = [g0 + [d, 0, 0], g0 + [d, 0, d], g0 + [0, 0, d], g0]  # one coordinate changes per move
             self.run_goal(op, g0, a.lead_in_s, "scenario")
+            # then round a square (up and back, the demo's directions) from where the target got to: each move changes
+            # one coordinate of the goal, and each corner is within step * sqrt(2) of a point the target reached
+            base = np.round(self.target_mm(op), 1)
+            d = a.step_mm
+            square = [base + [0, 0, d], base + [0, d, d], base + [0, d, 0], base]
             t_soak0 = self.now()
             last_reopen = self.now()
             k = 0
@@ -302,7 +315,9 @@ class Soak:
         exc_lines = [line for line in log.splitlines() if re.match(r"^\w*(Error|Exception)\b", line)]
         rss = np.array([s["rss_mib"] for s in self.samples])
         t = np.array([s["t_s"] for s in self.samples])
-        after = rss[t >= t[0] + 60] if len(rss) else rss
+        # "after the first minute": of autonomy (the controller is built when the first run starts: a step, not drift)
+        start = self.goals[0]["t_set_s"] if self.goals else (t[0] if len(t) else 0.0)
+        after = rss[t >= start + 60] if len(rss) else rss
         base = float(after[0]) if len(after) else float("nan")
         counts: dict[str, int] = {}
         for g in self.goals:
@@ -314,6 +329,7 @@ class Soak:
             "observers": self.args.observers,
             "device": self.args.device,
             "rss_first_mib": float(rss[0]) if len(rss) else None,
+            "autonomy_from_s": start,
             "rss_after_1min_mib": base,
             "rss_last_mib": float(rss[-1]) if len(rss) else None,
             "rss_max_mib": float(rss.max()) if len(rss) else None,
@@ -336,7 +352,7 @@ class Soak:
 def print_table(r: dict) -> None:
     print(f"\n## app soak: {r['minutes']:g} min after the lead-in, goal every {r['goal_every_s']:g} s, operator tab "
           f"reopened every {r['reopen_every_s']:g} s, {r['observers']} observers, device {r['device']}\n")  # fmt: skip
-    print("| resident memory (MiB) | first | after 1 min | last | max | growth after 1 min |")
+    print("| resident memory (MiB) | first | 1 min into autonomy | last | max | growth after that minute |")
     print("| --- | --- | --- | --- | --- | --- |")
     print(f"| server | {r['rss_first_mib']} | {r['rss_after_1min_mib']} | {r['rss_last_mib']} | {r['rss_max_mib']} | "
           f"{r['rss_growth_after_1min_pct']} % |\n")  # fmt: skip
@@ -368,7 +384,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog="\n".join(__doc__.splitlines()[1:]),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--minutes", type=float, default=30.0, help="length of the soak after the lead-in")
-    ap.add_argument("--lead-in-s", type=float, default=120.0, help="at most this long for the scenario's own goal")
+    ap.add_argument("--lead-in-s", type=float, default=60.0, help="this long for the scenario's own goal")
     ap.add_argument("--goal-every-s", type=float, default=10.0, help="a new goal this often")
     ap.add_argument("--reopen-every-s", type=float, default=60.0, help="the operator's tab is closed and reopened")
     ap.add_argument("--observers", type=int, default=2, help="observer tabs, each in a browser of its own")
