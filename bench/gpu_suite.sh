@@ -65,6 +65,12 @@ if [[ $DEVICE != cpu ]]; then
       || echo "warning: the wheel install failed"
     export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
   fi
+  # Ray (bench/gpu_wheels.sh's .whl_ray): its first half staged in /tmp/kit by an earlier call, the second here
+  [[ -f .whl_ray/a/ray.tar.xz.part.aa ]] && mkdir -p /tmp/kit && cp .whl_ray/a/ray.tar.xz.part.aa /tmp/kit/
+  if [[ -f .whl_ray/b/ray.tar.xz.part.ab && -f /tmp/kit/ray.tar.xz.part.aa && ! -d /tmp/site/ray ]]; then
+    mkdir -p /tmp/site && cat /tmp/kit/ray.tar.xz.part.aa .whl_ray/b/ray.tar.xz.part.ab | xz -d | tar -x -C /tmp/site \
+      || echo "warning: the Ray install failed"
+  fi
   GPU_NAME=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -n 1)
   MACHINE="$GPU_NAME, driver $(nvidia-smi --query-gpu=driver_version --format=csv,noheader 2>/dev/null | head -n 1)"
   CARD=${CARD:-$(grep -oiE "h100|h200|a100|l40s?|b200|gh200" <<<"$GPU_NAME" | head -n 1 | tr 'A-Z' 'a-z')}

@@ -6,6 +6,9 @@
 #                         needs for the tests: every step but newton and app
 #   .whl_newton/  4.5 MB  newton 1.8.0 (the peer benchmark, on warp-lang 1.19.0) and scikit-fem (the P1 FEM reference)
 #   .whl_app/     6.2 MB  viser and what it imports that a PyTorch machine may lack: the app step
+#   .whl_ray/a, .whl_ray/b  14 MB each  Ray 2.61.0 without its Java jars, dashboard UI and libraries (rllib, data,
+#                         serve, train, tune, ...): what `tissue-mppi sweep --ray` needs, as an xz tar in two halves
+#                         (81 MB as a wheel: over one call's carry beside the Warp kit)
 # Wheels already there are kept. newton's tests and example assets, zstandard's cffi backend and viser's client
 # sources are stripped (not used there; the built client stays).
 set -euo pipefail
@@ -40,3 +43,24 @@ for w in .whl_app/zstandard-*.whl .whl_app/viser-*.whl; do
   python3 -m zipfile -l "$w" | grep -qE "zstandard/_cffi|viser/client/src/" && strip "$w" "zstandard/_cffi*.so" viser/client/src
 done
 du -sh .whl .whl_newton .whl_app
+
+# Ray, stripped to what sweeps use, as a tar (file modes kept: its gcs_server and raylet are executables), in halves
+if [[ ! -f .whl_ray/b/ray.tar.xz.part.ab ]]; then
+  tmp=$(mktemp -d)
+  python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+    --platform manylinux2014_x86_64 -d "$tmp" ray==2.61.0
+  python3 - "$tmp"/ray-*.whl "$tmp/x" <<'PY'
+import os, sys, zipfile
+z = zipfile.ZipFile(sys.argv[1])
+for i in z.infolist():
+    path = z.extract(i, sys.argv[2])
+    if (i.external_attr >> 16) & 0o777:
+        os.chmod(path, (i.external_attr >> 16) & 0o777)
+PY
+  (cd "$tmp/x" && rm -rf ray/jars ray/dashboard/client/build ray/rllib ray/data ray/serve ray/llm ray/train ray/tune \
+    ray/air ray/workflow && tar -cf - ray ray-*.dist-info | xz -T2 -6 > "$tmp/ray.tar.xz")
+  mkdir -p .whl_ray/a .whl_ray/b
+  split -n 2 "$tmp/ray.tar.xz" "$tmp/ray.tar.xz.part."
+  mv "$tmp/ray.tar.xz.part.aa" .whl_ray/a/ && mv "$tmp/ray.tar.xz.part.ab" .whl_ray/b/
+  rm -rf "$tmp"
+fi
