@@ -69,6 +69,7 @@ def one(label: str, runs, engine, ref: dict | None, out_root: Path, base_setup: 
     info = getattr(engine, "info", {}) or outcome.engine
     records = outcome.records
     run_s = [r["run_s"] for r in records.values()]
+    cpu_s = [r.get("cpu_s", float("nan")) for r in records.values()]
     first_extra = []  # a fresh worker's first run's setup against the same run's in process (kernels loaded there)
     seen: set[str] = set()
     for key, r in records.items():  # the plan's order: each worker's runs in the order it got them
@@ -81,7 +82,8 @@ def one(label: str, runs, engine, ref: dict | None, out_root: Path, base_setup: 
         same = sum(strip_timing(a[k]) != b.get(k) for k in a)
     return {
         "config": label, "runs": len(records), "loop_s": loop, "runs_per_min": 60.0 * len(records) / loop,
-        "run_s_mean": statistics.fmean(run_s), "worker_start_s": info.get("worker_start_s", []),
+        "run_s_mean": statistics.fmean(run_s), "cpu_s_mean": statistics.fmean(cpu_s),
+        "worker_start_s": info.get("worker_start_s", []),
         "first_run_extra_s": first_extra, "latency_s": info.get("dispatch_overhead_s", []),
         "ok": sum(r["status"] == "ok" for r in records.values()), "differ": same, "records": records,
     }  # fmt: skip
@@ -92,21 +94,27 @@ def med(xs) -> float:
 
 
 def table(rows: list[dict], overhead: dict | None) -> str:
-    lines = ["| configuration | runs | loop s | runs per minute | mean run s (worker) | worker start s (median) | "
+    lines = ["| configuration | runs | loop s | runs per minute | mean run s (worker) | mean CPU s per run (worker) | "
+             "worker start s (median) | "
              "first run's extra setup s | driver latency per run ms (median) | records against in process |",
-             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         differ = "-" if r["differ"] is None else ("same" if r["differ"] == 0 else f"{r['differ']} differ")
         start = f"{med(r['worker_start_s']):.2f}" if r["worker_start_s"] else "-"
         extra = f"{med(r['first_run_extra_s']):.2f}" if r["first_run_extra_s"] else "-"
         lat = f"{1e3 * med(r['latency_s']):.1f}" if r["latency_s"] else "-"
         lines.append(f"| {r['config']} | {r['runs']} | {r['loop_s']:.1f} | {r['runs_per_min']:.2f} | "
-                     f"{r['run_s_mean']:.2f} | {start} | {extra} | {lat} | {differ} |")  # fmt: skip
+                     f"{r['run_s_mean']:.2f} | {r['cpu_s_mean']:.2f} | {start} | {extra} | {lat} | "
+                     f"{differ} |")  # fmt: skip
     if overhead:
-        lines += ["", f"Ray's overhead per run (1 worker with {overhead['threads']} CPU thread(s), "
-                  f"its start included, against in process): **{overhead['per_run_s']:.2f} s = "
-                  f"{100 * overhead['fraction']:.1f}%** of the mean in-process run ({overhead['run_s']:.2f} s); the "
-                  f"driver's own latency per run {1e3 * overhead['latency_s']:.1f} ms."]  # fmt: skip
+        o = overhead
+        lines += ["", f"Ray's overhead per run (1 worker with {o['threads']} CPU thread(s) against in process): "
+                  f"wall {o['per_run_s']:+.2f} s per run ({100 * o['fraction']:+.1f}% of the mean in-process run, "
+                  f"{o['run_s']:.2f} s; the worker's start included; on a CPU shared with other jobs this difference "
+                  f"is mostly theirs); CPU {o['cpu_extra_s']:+.3f} s per run ({100 * o['cpu_fraction']:+.1f}% of the "
+                  f"in-process run's {o['run_cpu_s']:.2f} CPU s); the driver's latency {1e3 * o['latency_s']:.1f} ms "
+                  f"per run ({100 * o['latency_s'] / o['run_s']:.2f}%) and the worker's start {o['start_s']:.2f} s, "
+                  "once per worker."]  # fmt: skip
     return "\n".join(lines)
 
 
@@ -177,8 +185,11 @@ def main(argv: list[str] | None = None) -> None:
     if ref is not None and one_worker is not None:
         base = rows[0]
         per_run = (one_worker["loop_s"] - base["loop_s"]) / n
+        cpu_extra = one_worker["cpu_s_mean"] - base["cpu_s_mean"]
         overhead = {"per_run_s": per_run, "fraction": per_run / base["run_s_mean"], "run_s": base["run_s_mean"],
-                    "latency_s": med(one_worker["latency_s"]), "threads": one_worker["threads"]}  # fmt: skip
+                    "cpu_extra_s": cpu_extra, "cpu_fraction": cpu_extra / base["cpu_s_mean"],
+                    "run_cpu_s": base["cpu_s_mean"], "latency_s": med(one_worker["latency_s"]),
+                    "start_s": med(one_worker["worker_start_s"]), "threads": one_worker["threads"]}  # fmt: skip
     load1 = os.getloadavg()
     commit = a.commit or code_commit()
     card = card_name(a.device)

@@ -5,7 +5,8 @@ finished run, what ``--resume`` reads) and the in-process engine.
 A record is a JSON object: ``key`` (the run's identity: everything that decides its result), ``group``, ``name``
 (the scenario), ``params`` (the varied settings' values), ``seed``, ``repeat``, ``status`` ("ok"; "error": the run
 raised, ``error`` says what; "failed": its worker died ``MAX_ATTEMPTS`` times, ``error`` says why), ``result``
-(``RunResult.to_json()`` less the gripper paths, status ok), ``attempts``, ``worker`` (host:pid) and ``run_s``.
+(``RunResult.to_json()`` less the gripper paths, status ok), ``attempts``, ``worker`` (host:pid), ``run_s`` and
+``cpu_s`` (the run's wall and CPU seconds in its process, all its threads).
 ``TIMING_FIELDS`` are the parts that differ between two runs of the same inputs.
 """
 
@@ -36,7 +37,7 @@ else:  # pragma: no cover
 RUNS_LOG = "runs.jsonl"
 MAX_ATTEMPTS = 3  # a run whose worker dies is tried this many times in all (retried at most twice)
 TIMING_FIELDS = {
-    "record": ("run_s", "worker", "attempts"),
+    "record": ("run_s", "cpu_s", "worker", "attempts"),
     "result": ("wall_time_s", "setup_time_s", "time_per_iteration_s", "iteration_s"),
     "grasp": ("select_s",),
     "reach": ("seconds",),
@@ -168,7 +169,7 @@ def execute_run(run: SweepRun, *, should_stop: Callable[[], bool] | None = None,
     early. A run that raises gives a record with status "error" and the exception's text (the sweep goes on)."""
     from control.runner import run_scenario
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         sc = parse_scenario(run.scenario, run.path).with_settings(run.settings)
         if run.fine_scene:
@@ -178,15 +179,15 @@ def execute_run(run: SweepRun, *, should_stop: Callable[[], bool] | None = None,
         result = run_scenario(sc, progress=progress, config_overrides=run.config or None, should_stop=should_stop)
     except Exception as e:  # the run's own failure (bad target, blow-up, a bug): a result of its inputs
         text = " ".join(f"{type(e).__name__}: {e}".split())
-        return make_record(run, "error", error=text, run_s=time.perf_counter() - t0)
+        return make_record(run, "error", error=text, run_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
     if not result.complete:
         return None
     data = {k: v for k, v in result.to_json().items() if k != "gripper_mm"}
-    return make_record(run, "ok", result=data, run_s=time.perf_counter() - t0)
+    return make_record(run, "ok", result=data, run_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
 
 
 def make_record(run: SweepRun, status: str, *, result: dict | None = None, error: str = "", run_s: float = 0.0,
-                attempts: int = 1, worker: str = "") -> dict:  # fmt: skip
+                cpu_s: float = 0.0, attempts: int = 1, worker: str = "") -> dict:  # fmt: skip
     """A runs.jsonl record of ``run`` (module docstring)."""
     record: dict[str, Any] = {"key": run.key, "group": run.group, "name": run.name, "params": run.params,
                               "seed": run.seed, "repeat": run.repeat, "status": status}  # fmt: skip
@@ -194,7 +195,12 @@ def make_record(run: SweepRun, status: str, *, result: dict | None = None, error
         record["result"] = result
     if error:
         record["error"] = error
-    record |= {"attempts": attempts, "worker": worker or f"{socket.gethostname()}:{os.getpid()}", "run_s": run_s}
+    record |= {
+        "attempts": attempts,
+        "worker": worker or f"{socket.gethostname()}:{os.getpid()}",
+        "run_s": run_s,
+        "cpu_s": cpu_s,
+    }
     return record
 
 
