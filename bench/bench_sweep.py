@@ -161,7 +161,9 @@ def main(argv: list[str] | None = None) -> None:
     from control.sweep_ray import RayEngine
 
     t0 = time.perf_counter()
-    ray.init(num_cpus=cores, include_dashboard=False, log_to_driver=False)
+    from control.sweep_ray import local_gpus
+
+    ray.init(num_cpus=cores, num_gpus=local_gpus(), include_dashboard=False, log_to_driver=False)
     ray_init_s = time.perf_counter() - t0
     skipped = []
     try:

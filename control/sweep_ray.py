@@ -41,6 +41,14 @@ def import_ray():
     return ray
 
 
+def local_gpus() -> int:
+    """The CUDA devices Warp sees here (CUDA_VISIBLE_DEVICES honoured): a local Ray's GPUs, so that they do not rest
+    on Ray's own detection."""
+    import warp as wp
+
+    return wp.get_cuda_device_count() if wp.is_cuda_available() else 0
+
+
 class SweepWorker:
     """A Ray actor that runs sweep runs (``run``), one at a time, in one process for its life. ``status`` answers
     while a run is going (the actor has a second thread for it): the run's key and its iteration."""
@@ -114,7 +122,7 @@ class RayEngine:
             import logging
 
             t0 = time.perf_counter()
-            kw = {} if self.address else {"include_dashboard": False}
+            kw = {} if self.address else {"include_dashboard": False, "num_gpus": local_gpus()}
             ray.init(address=self.address, log_to_driver=False, logging_level=logging.WARNING, **kw)
             init_s = time.perf_counter() - t0
             log(f"Ray: {'joined ' + self.address if self.address else 'started a local Ray'} in {init_s:.1f} s")
