@@ -20,6 +20,7 @@ def tasks_cmd(
     oracle_pairs: int = 6,
     resume: bool = False,
     processes: int = 1,
+    deadline_s: float | None = None,
     ray: bool = False,
     workers: int | None = None,
     gpus_per_run: float | None = None,
@@ -46,6 +47,8 @@ def tasks_cmd(
         oracle_pairs: pairs of grippers the oracle runs per task.
         resume: continue in OUT_DIR: runs already in its runs.jsonl are not run again.
         processes: worker processes of this machine, each running whole tasks (on a GPU they share the card).
+        deadline_s: with --processes: after this many seconds the tasks still running are stopped (the report holds
+            the finished ones; --resume runs the rest).
         ray: run on a local Ray (control/sweep_ray.py), --workers of them.
         workers: Ray workers (default: as the machine's cores or GPUs hold).
         gpus_per_run: share of a GPU per Ray worker for CUDA runs (0.125: eight workers per card).
@@ -76,7 +79,7 @@ def tasks_cmd(
                                  oracle_pairs)  # fmt: skip
     engine = user_study.run_study_in_process
     if processes > 1:
-        engine = user_study.StudyPool(processes)
+        engine = user_study.StudyPool(processes, deadline_s)
     if ray:
         from control.sweep_ray import RayEngine
 

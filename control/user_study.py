@@ -209,6 +209,7 @@ class StudyPool:
     whole tasks (``_task_records``): on one GPU, processes that share the card overlap one another's host work."""
 
     workers: int = 2
+    deadline_s: float | None = None  # after this many seconds the tasks still running are stopped (not recorded)
 
     def __call__(self, runs: list[SweepRun], on_record, log) -> dict:
         import multiprocessing
@@ -219,13 +220,28 @@ class StudyPool:
             by_task.setdefault(r.params["task"], []).append(r)
         done = 0
         ctx = multiprocessing.get_context("spawn")  # no forked Warp or CUDA state
-        with ProcessPoolExecutor(self.workers, mp_context=ctx) as pool:
+        pool = ProcessPoolExecutor(self.workers, mp_context=ctx)
+        import time
+        from concurrent.futures import TimeoutError as FuturesTimeout
+
+        t_end = None if self.deadline_s is None else time.monotonic() + self.deadline_s
+        try:
             futures = {pool.submit(_task_records, rs): label for label, rs in by_task.items()}
-            for f in as_completed(futures):
-                for record in f.result():
-                    on_record(record)
-                    done += 1
-                log(f"[{done}/{len(runs)}] task {futures[f]} done")
+            try:
+                for f in as_completed(futures, timeout=None if t_end is None else max(0.0, t_end - time.monotonic())):
+                    for record in f.result():
+                        on_record(record)
+                        done += 1
+                    log(f"[{done}/{len(runs)}] task {futures[f]} done")
+            except FuturesTimeout:
+                log(f"deadline ({self.deadline_s:g} s): the tasks still running are stopped, not recorded")
+                raise KeyboardInterrupt from None
+        except KeyboardInterrupt:  # Ctrl-C, a timeout's SIGINT or the deadline: the finished tasks are recorded
+            for p in list(getattr(pool, "_processes", {}).values()):
+                p.terminate()
+            raise
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
         return {"engine": f"{self.workers} processes (an oracle's task ends at its first success)",
                 "workers": self.workers}  # fmt: skip
 
