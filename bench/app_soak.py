@@ -149,7 +149,7 @@ class Soak:
         page.on("console", console)
         page.goto(self.url)
         page.wait_for_function("() => !document.body.innerText.includes('Connecting...')")
-        page.wait_for_function("() => /has control/i.test(document.body.innerText)")
+        page.wait_for_function("() => /(has|have) control/i.test(document.body.innerText)")
         return page
 
     def take_control(self, page) -> str:
