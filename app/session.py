@@ -251,7 +251,13 @@ class Session:
                 return False, "pick at least one target first (click the tissue)"
             snap = self.snapshot
             tol_mm = self.settings.get("task", "tolerance") * 1e3
-            if snap is not None and len(snap.errors_mm) == len(self._targets) and np.all(snap.errors_mm < tol_mm):
+            # the targets where the last snapshot saw them, against the goals as they are now: a goal moved just
+            # before the press (an edit, then Start) counts before the loop thread has published it
+            if snap is not None and len(snap.targets) == len(self._targets):
+                errs = np.linalg.norm(snap.targets - np.stack([t.goal for t in self._targets]), axis=1) * 1e3
+            else:
+                errs = None
+            if errs is not None and np.all(errs < tol_mm):
                 return False, (f"every target is already within {tol_mm:g} mm of its goal: move a goal first (drag "
                                "its gizmo or type Goal (mm))")  # fmt: skip
             self._mode = "autonomy"
@@ -539,7 +545,11 @@ class Session:
             self.snapshot = snap
 
     def _suggest_grasps(self) -> None:
-        """Score candidate grasps from the plant's current state for the current targets and goals (loop thread)."""
+        """Score candidate grasps from the plant's current state for the current targets and goals (loop thread).
+        The state that asked for them (autonomy paused, or refused for a goal out of reach, and why) is published
+        first: the scoring takes seconds (tens of them on a loaded CPU), and the tabs would show the old status."""
+        if self._dirty:
+            self._publish(None)
         with self._lock:
             targets = list(self._targets)
         identified = self._auto.identify.identifier if self.settings.identify.enabled else None

@@ -5,7 +5,8 @@ log; default: the paper-scale liver demo) and drives it from headless Chromium (
 takes control and starts autonomy, and ``--observers`` observer tabs in browsers of their own. Every
 ``--goal-every-s`` the operator types a new goal into "Goal, absolute (mm)" and presses Start autonomy if the last run
 has ended: first the scenario's own goal (for ``--lead-in-s``: the demo's approach), then round a square of side
-``--step-mm`` (up and back) from where the target got to, one coordinate per move. Every ``--reopen-every-s`` it
+``--step-mm`` from where the target got to, back toward where it started (the approach ends near the strain limit:
+a square beyond it is refused as out of reach, goal after goal), one coordinate per move. Every ``--reopen-every-s`` it
 closes its tab and opens a new one in its browser, which gets control back (its browser's seat) or takes it once
 the closed tab's control is free.
 
@@ -13,7 +14,11 @@ Recorded: the server's resident memory (/proc/PID/status VmRSS) every ``--sample
 reports it on the status line and in its notifications (reached, refused with the reason the app gives, or not
 reached when the next goal came, with the error left); how control came back after each reopen; what every observer
 tab's control line said; tracebacks in the server's log and errors in the pages. A table goes to stdout at the end
-(and ``--out``: JSON).
+(and ``--out``: JSON) with the issue's criteria, each pass or fail: resident memory growth under 5 % after the first
+minute of autonomy, no exception in the server's log (nor in the pages), every goal either reached or refused with
+its reason (a goal the next one overtook while autonomy still ran toward it is neither: it fails this), every reopened
+tab back in control, every observer watching, and the soak run to its end (a server that dies, or a script error,
+ends the soak early and fails it; the figures up to then are still written).
 
     python -m bench.app_soak --minutes 30 --out bench/results/app_soak_cpu_30min.json
     python -m bench.app_soak --minutes 4                                                # a short check
@@ -52,9 +57,13 @@ GOAL_INPUTS = """(label) => {
   while (box && box.querySelectorAll('input').length < 3) box = box.parentElement;
   return box ? [...box.querySelectorAll('input')].slice(0, 3).map(i => i.id || null) : null;
 }"""
-# a notification saying autonomy will not start for this goal (a warning that it "may be out of reach" is only noted:
-# autonomy runs anyway, and its end is the outcome)
-REFUSED = re.compile(r"Cannot start|refus|not reachable", re.I)
+# a notification (or the status line) saying autonomy will not start for this goal: "Cannot start autonomy" (e.g.
+# every target already within tolerance), "Goal out of reach: ... Autonomy did not start" (the reach check); a run
+# that starts and then stops (the iteration limit, no progress, held at the strain limit) is "stopped", with its reason
+REFUSED = re.compile(r"Cannot start|did not start|refus", re.I)
+GROWTH_LIMIT_PCT = 5.0  # the issue's criterion
+# a line of the server's log that reports a fault (the server prints tracebacks; viser and asyncio log errors)
+FAULT = re.compile(r"traceback|error|exception", re.I)
 TARGET_POSITION = """() => { const o = window.__viserMutable && window.__viserMutable.nodeRefFromName['/targets/0'];
   return o ? [o.position.x, o.position.y, o.position.z] : null; }"""
 NOTIFICATIONS = """() => [...document.querySelectorAll('.mantine-Notification-root')].map(n => n.innerText.trim())"""
@@ -96,7 +105,7 @@ class Soak:
         self.page_errors: list[str] = []
         self.console_errors: dict[str, int] = {}
         self.notes: list[dict] = []
-        self._seen_notes: set[str] = set()
+        self._shown_notes: set[str] = set()  # the notifications on the operator's page at the last look
 
     def now(self) -> float:
         return time.monotonic() - self.t0
@@ -188,15 +197,13 @@ class Soak:
                 box.fill(f"{goal_mm[axis]:.2f}")
 
     def poll_notes(self, page) -> list[str]:
-        """Notifications now on the operator's page that were not seen before (each kept with its time)."""
-        fresh = []
-        for text in page.evaluate(NOTIFICATIONS):
-            if text not in self._seen_notes:
-                self._seen_notes.add(text)
-                fresh.append(text)
-                self.notes.append({"t_s": round(self.now(), 1), "text": " ".join(text.split())})
-        if len(self._seen_notes) > 200:  # an old one repeated later counts again
-            self._seen_notes.clear()
+        """Notifications now on the operator's page that were not there at the last look (each kept with its time).
+        The same text shown again later (the same refusal for another goal, after the first closed) is new again."""
+        shown = page.evaluate(NOTIFICATIONS)
+        fresh = [text for text in dict.fromkeys(shown) if text not in self._shown_notes]
+        self._shown_notes = set(shown)
+        for text in fresh:
+            self.notes.append({"t_s": round(self.now(), 1), "text": " ".join(text.split())})
         return fresh
 
     # ------------------------------------------------------------------ one goal
@@ -213,6 +220,7 @@ class Soak:
         last = None
         t_end = time.monotonic() + seconds
         while time.monotonic() < t_end:
+            self.check_server()
             st = status_of(page.inner_text("body"))
             for note in self.poll_notes(page):
                 rec["notes"].append(" ".join(note.split()))
@@ -229,8 +237,8 @@ class Soak:
                 elif st["mode"] == "idle" and rec["outcome"] is None:
                     if running_seen:  # the run toward this goal ended: how, the status line says
                         ok = st["success"] == "yes"
-                        rec.update(outcome="reached" if ok else "stopped", after_s=round(self.now() - t_set, 1),
-                                   reason=st["message"])  # fmt: skip
+                        how = "reached" if ok else "refused" if REFUSED.search(st["message"]) else "stopped"
+                        rec.update(outcome=how, after_s=round(self.now() - t_set, 1), reason=st["message"])
                     elif not pressed:
                         page.get_by_role("button", name="Start autonomy").dispatch_event("click")
                         pressed = True
@@ -252,17 +260,31 @@ class Soak:
                 return
             self.samples.append({"t_s": round(self.now(), 1), "rss_mib": round(rss_mib(self.proc.pid), 1)})
 
-    def check_observers(self, observers) -> None:
+    def check_server(self) -> None:
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"the server exited (status {self.proc.returncode}) at {self.now():.0f} s")
+
+    def check_observers(self, observers, op) -> None:
+        """Each observer's control line, and its status line beside the operator's (they show the same session)."""
+        mine = status_of(op.inner_text("body"))
         for i, page in enumerate(observers):
+            t_end = time.monotonic() + 30.0  # an observer tab may show the hand-over a moment later
             text = page.inner_text("body")
+            while "has control: you are watching" not in text and time.monotonic() < t_end:
+                time.sleep(0.5)
+                text = page.inner_text("body")
             line = next((x for x in text.splitlines() if "has control" in x), "")
-            self.observer_lines.append({"t_s": round(self.now(), 1), "observer": i + 1, "line": line.strip()})
+            st = status_of(text)
+            self.observer_lines.append({"t_s": round(self.now(), 1), "observer": i + 1, "line": line.strip(),
+                                        "status": st and [st["mode"], st["errors_mm"]],
+                                        "operator_status": mine and [mine["mode"], mine["errors_mm"]]})  # fmt: skip
 
     # ------------------------------------------------------------------ the run
     def run(self) -> dict:
         from playwright.sync_api import sync_playwright
 
         a = self.args
+        self.aborted, t_soak0 = None, None
         self.start_server()
         self._stop = threading.Event()
         threading.Thread(target=self.sample, daemon=True).start()
@@ -276,16 +298,22 @@ class Soak:
             self.reopens.append({"t_s": round(self.now(), 1), "how": self.take_control(op), "reopened": False})
             observers = [self.open_page(c, f"observer {i + 1}") for i, c in enumerate(ob_contexts)]
             g0 = self.read_goal(op)  # the scenario's goal (mm)
+            rest = self.target_mm(op)  # where the target starts
             self.run_goal(op, g0, a.lead_in_s, "scenario")
-            # then round a square (up and back, the demo's directions) from where the target got to: each move changes
-            # one coordinate of the goal, and each corner is within step * sqrt(2) of a point the target reached
+            # then round a square from where the target got to, back toward where it started (in the two coordinates
+            # the approach moved most): each move changes one coordinate of the goal, each corner is within
+            # step * sqrt(2) of a point the target reached, and none stretches the tissue further than the approach
             base = np.round(self.target_mm(op), 1)
-            d = a.step_mm
-            square = [base + [0, 0, d], base + [0, d, d], base + [0, d, 0], base]
+            moved = base - rest
+            i, j = sorted(np.argsort(-np.abs(moved))[:2])
+            u, v = np.zeros(3), np.zeros(3)
+            u[j], v[i] = -np.sign(moved[j]) * a.step_mm, -np.sign(moved[i]) * a.step_mm
+            square = [base + u, base + u + v, base + v, base]
             t_soak0 = self.now()
             last_reopen = self.now()
             k = 0
             while self.now() - t_soak0 < a.minutes * 60:
+                self.check_server()
                 if self.now() - last_reopen >= a.reopen_every_s:
                     op.close()
                     t = self.now()
@@ -297,11 +325,18 @@ class Soak:
                     print(f"[{self.now():6.0f} s] operator tab reopened: control {how} after "
                           f"{self.now() - t:.1f} s", flush=True)  # fmt: skip
                     last_reopen = self.now()
-                    self.check_observers(observers)
+                    self.check_observers(observers, op)
                 self.run_goal(op, square[k % 4], a.goal_every_s, f"square {k % 4 + 1}")
                 k += 1
-            self.check_observers(observers)
+            self.check_observers(observers, op)
+        except Exception as e:  # the soak ends early: what it recorded is still reported (and fails the criteria)
+            import traceback
+
+            traceback.print_exc()
+            self.aborted = f"{type(e).__name__}: {e}"
+            print(f"[{self.now():6.0f} s] the soak ended early: {self.aborted}", flush=True)
         finally:
+            self.soak_s = self.now() - t_soak0 if t_soak0 is not None else 0.0
             self._stop.set()
             browser.close()
             pw.stop()
@@ -312,7 +347,8 @@ class Soak:
     def report(self) -> dict:
         log = self.log_path.read_text(errors="replace")
         tracebacks = log.count("Traceback (most recent call last)")
-        exc_lines = [line for line in log.splitlines() if re.match(r"^\w*(Error|Exception)\b", line)]
+        exc_lines = [line for line in log.splitlines() if FAULT.search(line)]
+        other_lines = [line for line in log.splitlines() if not line.startswith("tissue-mppi: ")]
         rss = np.array([s["rss_mib"] for s in self.samples])
         t = np.array([s["t_s"] for s in self.samples])
         # "after the first minute": of autonomy (the controller is built when the first run starts: a step, not drift)
@@ -322,7 +358,35 @@ class Soak:
         counts: dict[str, int] = {}
         for g in self.goals:
             counts[g["outcome"]] = counts.get(g["outcome"], 0) + 1
+        growth = round(100.0 * (float(after.max()) - base) / base, 2) if len(after) else None
+        a = self.args
+        reopened = len([x for x in self.reopens if x["reopened"]])
+        watching = [x for x in self.observer_lines if "has control: you are watching" in x["line"]]
+        unexplained = [g for g in self.goals if g["outcome"] != "reached" and not g["reason"].strip()]
+        criteria = {
+            "ran to the end": (self.aborted is None and self.soak_s >= a.minutes * 60,
+                               f"{self.soak_s / 60:.1f} of {a.minutes:g} min" + (f"; ended: {self.aborted}"
+                                                                                  if self.aborted else "")),
+            f"memory growth under {GROWTH_LIMIT_PCT:g} % after the first minute": (
+                growth is not None and growth < GROWTH_LIMIT_PCT, f"{growth} %"),
+            "no exception in the server's log or the pages": (
+                tracebacks == 0 and not exc_lines and not self.page_errors,
+                f"{tracebacks} tracebacks, {len(exc_lines)} error lines, {len(self.page_errors)} page errors"),
+            "every goal reached or refused with its reason": (
+                bool(self.goals) and set(counts) <= {"reached", "refused"} and not unexplained,
+                ", ".join(f"{n} {k}" for k, n in counts.items())),
+            # (a reopened tab that does not get control ends the soak: take_control raises)
+            "every reopened tab back in control": (reopened > 0 or self.soak_s < a.reopen_every_s,
+                                                   f"{reopened} reopens"),
+            "every observer watching": (
+                bool(self.observer_lines) and len(watching) == len(self.observer_lines),
+                f"{len(watching)} of {len(self.observer_lines)} observer lines"),
+        }  # fmt: skip
         return {
+            "passed": all(ok for ok, _ in criteria.values()),
+            "criteria": {k: {"pass": bool(ok), "figure": fig} for k, (ok, fig) in criteria.items()},
+            "aborted": self.aborted,
+            "soak_s": round(self.soak_s, 1),
             "minutes": self.args.minutes,
             "goal_every_s": self.args.goal_every_s,
             "reopen_every_s": self.args.reopen_every_s,
@@ -333,9 +397,10 @@ class Soak:
             "rss_after_1min_mib": base,
             "rss_last_mib": float(rss[-1]) if len(rss) else None,
             "rss_max_mib": float(rss.max()) if len(rss) else None,
-            "rss_growth_after_1min_pct": round(100.0 * (float(after.max()) - base) / base, 2) if len(after) else None,
+            "rss_growth_after_1min_pct": growth,
             "tracebacks_in_log": tracebacks,
             "exception_lines": exc_lines[:20],
+            "other_log_lines": other_lines[:50],
             "goal_outcomes": counts,
             "goals": self.goals,
             "reopens": self.reopens,
@@ -377,7 +442,12 @@ def print_table(r: dict) -> None:
            f"{min(page):.1f}-{max(page):.1f} s to connect)" if after else ""))  # fmt: skip
     lines = {re.sub(r"\d+", "N", x["line"]) for x in r["observer_lines"]}
     print(f"observers' control line: {sorted(lines)}")
-    print(f"load average at the end: {', '.join(f'{x:.2f}' for x in r['load_average'])}")
+    print(f"load average at the end: {', '.join(f'{x:.2f}' for x in r['load_average'])}\n")
+    print("| criterion | figure | |\n| --- | --- | --- |")
+    for name, c in r["criteria"].items():
+        print(f"| {name} | {c['figure']} | {'pass' if c['pass'] else '**FAIL**'} |")
+    verdict = "PASS: the soak meets every criterion" if r["passed"] else "FAIL: the soak does not meet every criterion"
+    print(f"\n{verdict}")
 
 
 def main() -> None:
@@ -403,6 +473,7 @@ def main() -> None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1))
         print(f"wrote {args.out}")
+    sys.exit(0 if result["passed"] else 1)
 
 
 if __name__ == "__main__":

@@ -344,9 +344,15 @@ def test_autonomy_refused_while_every_target_is_on_its_goal():
     s.step_once()
     ok, msg = s.start_autonomy()
     assert not ok and "already within 2.5 mm" in msg and s.mode == "idle"
+    # a goal moved just before the press counts, though no snapshot has been published since (the loop thread may be
+    # busy for seconds): the check is against the goals as they are now
     s.set_goal(0, s.snapshot.goals[0] + [0.01, 0.0, 0.0])
-    s.step_once()
+    assert s.snapshot.errors_mm[0] < 2.5
     assert s.start_autonomy()[0]
+    s.pause()
+    s.set_goal(0, s.snapshot.targets[0])  # and a goal moved back onto its target is refused before any snapshot
+    ok, msg = s.start_autonomy()
+    assert not ok and "already within 2.5 mm" in msg
 
 
 def test_plot_clock_starts_at_autonomy_start():
@@ -392,9 +398,18 @@ def test_goal_marks_and_the_reach_check_before_autonomy():
         if s.step_once().goal_marks == ("out",):
             break
     assert s.snapshot.goal_marks == ("out",)
+    seen, suggest = [], s._assist.suggest
+
+    def scoring(*args, **kw):  # what the tabs show while the grasps are scored (seconds on a CPU)
+        seen.append((s.snapshot.mode, s.snapshot.success, s.snapshot.message))
+        return suggest(*args, **kw)
+
+    s._assist.suggest = scoring
     assert s.start_autonomy()[0]
     snap = s.step_once()
     assert snap.mode == "idle" and snap.success is False and snap.iteration == 0
+    # the refusal is published before the scoring starts, not the "autonomy" of the hand-over
+    assert len(seen) == 1 and seen[0][:2] == ("idle", False) and "did not start" in seen[0][2]
     refused = [n for n in s.notifications_since(0) if n[1] == "Goal out of reach"]
     assert len(refused) == 1 and "tissue strain limit" in refused[0][2] and "did not start" in refused[0][2]
     assert snap.grasps is not None and len(snap.grasps.points) > 1  # the suggestions for this goal
