@@ -1,15 +1,19 @@
 """Reach in the app: each target's reachable region (``control.reach_check.ReachRegion``) for the goal markers, and
 the reach check before autonomy starts (``control.reach_check.check_reach``).
 
-A region is computed in the session's loop thread, one target at a time while the tissue rests (a few seconds on the
-2-core CPU), for the grasp and the tissue state of that moment; a new grasp, a new scene, a reset or an autonomy run
-makes the regions stale. The goal marker of a target is green while its goal lies inside the region, red outside
-it, and keeps its colour while the region is being computed. Units: SI.
+A region is computed one target at a time while the tissue rests (a few seconds on the 2-core CPU, half a second on
+CUDA), for the grasp and the tissue state of that moment; in the app on a worker thread of its own (``background``),
+so that the page stays live meanwhile (the selector copies the tissue state first, in the loop thread). A new grasp,
+a new scene, a reset or an autonomy run makes the regions stale (a region finished after that is dropped).
+The goal marker of a target is green while its goal lies inside the region, red outside it, and keeps
+its colour while the region is being computed. Units: SI.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
+import threading
 
 import numpy as np
 
@@ -21,6 +25,7 @@ from control.reach_check import LIMIT_NAMES, ReachRegion, ReachVerdict, check_re
 from sim.scenes import Scene
 
 IN, OUT, UNKNOWN = "in", "out", ""
+log = logging.getLogger(__name__)
 
 
 def _selector(plant: Plant, scene: Scene, targets: list[Target], settings: LoopSettings,
@@ -42,28 +47,63 @@ class ReachAdvisor:
         enabled: off: no regions and no check (a plant that is not a ``control.Plant`` is never checked).
     """
 
-    def __init__(self, config: GraspConfig | None = None, enabled: bool = True) -> None:
-        self.config, self.enabled = config, enabled
-        self._regions: dict[int, ReachRegion] = {}
+    def __init__(self, config: GraspConfig | None = None, enabled: bool = True, background: bool = False) -> None:
+        self.config, self.enabled, self.background = config, enabled, background
+        self._regions: dict[int, ReachRegion | None] = {}  # None: its computation failed (not tried again)
         self._epoch = 0  # bumps whenever the regions go stale
+        self._lock = threading.Lock()
+        self._job: threading.Thread | None = None
+        self._fresh = False  # a background region finished since the last ``collect``
 
     def forget(self) -> None:
         """The grasp, the scene or the tissue's state changed: every region is stale."""
-        self._regions.clear()
-        self._epoch += 1
+        with self._lock:
+            self._regions.clear()
+            self._epoch += 1
 
     def pending(self, targets: list[Target]) -> Target | None:
         """The next target (a display vertex) without a region, or None."""
-        return next((t for t in targets if t.vertex is not None and t.vertex not in self._regions), None)
+        with self._lock:
+            return next((t for t in targets if t.vertex is not None and t.vertex not in self._regions), None)
+
+    def busy(self) -> bool:
+        """Whether a background region is being computed."""
+        return self._job is not None and self._job.is_alive()
+
+    def collect(self) -> bool:
+        """Whether a background region finished since the last call (the marks may have changed)."""
+        with self._lock:
+            fresh, self._fresh = self._fresh, False
+        return fresh
 
     def compute(self, plant: Plant, scene: Scene, targets: list[Target], settings: LoopSettings) -> None:
-        """The region of the next pending target (loop thread, the tissue at rest)."""
+        """The region of the next pending target (loop thread, the tissue at rest): computed here, or with
+        ``background`` started on a worker thread (nothing while one runs)."""
         t = self.pending(targets)
-        if t is None or not self.enabled or not isinstance(plant, Plant):
+        if t is None or not self.enabled or not settings.run.check_reach or not isinstance(plant, Plant):
+            return
+        if self.busy():
             return
         k = targets.index(t)
-        sel = _selector(plant, scene, targets, settings, self.config)
-        self._regions[t.vertex] = ReachRegion.compute(sel, target=k)
+        sel = _selector(plant, scene, targets, settings, self.config)  # copies the tissue state
+        if not self.background:
+            self._regions[t.vertex] = ReachRegion.compute(sel, target=k)
+            return
+        epoch = self._epoch
+
+        def work() -> None:
+            try:
+                region = ReachRegion.compute(sel, target=k)
+            except Exception:  # a failed region leaves the marker uncoloured; the reach check still runs on Start
+                log.exception("the reachable region of target %d failed", k + 1)
+                region = None
+            with self._lock:
+                if epoch == self._epoch:
+                    self._regions[t.vertex] = region
+                    self._fresh = True
+
+        self._job = threading.Thread(target=work, name="reach-region", daemon=True)
+        self._job.start()
 
     def marks(self, targets: list[Target]) -> tuple[str, ...]:
         """Per target: ``IN`` where its goal lies in its region, ``OUT`` where not, ``UNKNOWN`` without a region."""
@@ -87,7 +127,8 @@ class ReachAdvisor:
         return "; ".join(parts)
 
     def check(self, plant: Plant, scene: Scene, targets: list[Target], settings: LoopSettings) -> ReachVerdict | None:
-        """The reach check of the current grasp toward every goal (None where it does not apply)."""
-        if not self.enabled or not isinstance(plant, Plant) or not targets:
+        """The reach check of the current grasp toward every goal (None where it does not apply, or where the
+        setting ``run.check_reach`` is off)."""
+        if not self.enabled or not settings.run.check_reach or not isinstance(plant, Plant) or not targets:
             return None
         return check_reach(_selector(plant, scene, targets, settings, self.config))

@@ -289,8 +289,10 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
             setup = scenario_setup(sc.with_settings(sets or {}))
             if setup.auto_grippers:  # point = "auto": selected once here, as ``tissue-mppi run`` does
                 print(f'selecting the grasp of gripper(s) {[g + 1 for g in setup.auto_grippers]} (point = "auto")...')
-                setup, picked = select_grasps(setup)
-                print(f"grasp selected at {picked['selected_mm']} mm in {picked['select_s']:.1f} s")
+                setup, picked, verdict = select_grasps(setup)
+                print(
+                    f"grasp selected at {picked['selected_mm']} mm in {picked['select_s']:.1f} s: {verdict.message()}"
+                )
         except ScenarioError as e:
             raise SystemExit(f"error: {e}") from None
         scene, settings = setup.scene, setup.settings
@@ -302,6 +304,7 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
         settings = loop_settings({**sets, "run": {**sets.get("run", {}), "device": device or sim.default_device()}})
     try:
         session = Session(scene, settings=settings, realtime=realtime, plant_factory=_plant_factory(setup),
+                          reach_in_background=True,
                           grasp=setup.grasp if setup is not None else None)  # fmt: skip
     except (ValueError, OSError) as e:
         raise SystemExit(f"error: cannot load scene {getattr(scene, 'name', scene)!r}: {e}") from None

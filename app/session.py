@@ -72,6 +72,8 @@ class Session:
             check (``app/reach_view.py``): a goal out of reach is refused with the reason, and grasps are suggested
             (a plant that is not a ``control.Plant`` is not checked).
         grasp: "Suggest grasp"'s selector settings (default: the device's, ``GraspConfig.for_device``).
+        reach_in_background: compute the reachable regions on a worker thread (the app: the page stays live
+            meanwhile); off, in the loop thread (deterministic: what the tests step through).
 
     The controller (and "Suggest grasp") knows the tissue as ``scene`` is, with the plant's material: a plant
     factory may give the plant more than that (a stiff inclusion), which then stays hidden from them.
@@ -88,6 +90,7 @@ class Session:
         realtime: bool = True,
         check_reach: bool = True,
         grasp: GraspConfig | None = None,
+        reach_in_background: bool = False,
     ) -> None:
         settings = settings or LoopSettings.for_device(device or "cpu")
         if device is not None and device != settings.run.device:
@@ -97,7 +100,7 @@ class Session:
         self._realtime = bool(realtime)
         self._last_snapshot = -np.inf  # perf_counter of the last snapshot built
         self._auto = Autonomy(controller_factory)
-        self._reach = ReachAdvisor(grasp, enabled=check_reach)
+        self._reach = ReachAdvisor(grasp, enabled=check_reach, background=reach_in_background)
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
@@ -496,14 +499,19 @@ class Session:
         return False
 
     def _reach_regions(self) -> None:
-        """While the tissue rests: the reachable region of the next target that has none (``ReachAdvisor``)."""
+        """While the tissue rests: the reachable region of the next target that has none (``ReachAdvisor``; in the
+        app on a worker thread, whose result is picked up here)."""
+        if self._reach.collect():
+            with self._lock:
+                self._dirty = True
         with self._lock:
             targets = list(self._targets)
-        if self._reach.pending(targets) is None:
+        if self._reach.pending(targets) is None or self._reach.busy():
             return
         self._reach.compute(self.plant, self.scene, targets, self.settings)
-        with self._lock:
-            self._dirty = True
+        if not self._reach.background:
+            with self._lock:
+                self._dirty = True
 
     def _hand_step(self) -> np.ndarray:
         """Idle / teleop: each gripper moves toward its hand-set goal at the rate limit."""

@@ -2,8 +2,8 @@
 # The wheels bench/gpu_suite.sh needs on a GPU machine that has numpy, scipy and PyTorch but not the project's other
 # packages and no registry (the device tool's machine: ../shared/tools/DEVICE.md). Run here, from the repository
 # root: bash bench/gpu_wheels.sh. Three git-ignored folders, carried separately because of the 64 MiB carry limit:
-#   .whl/         3.3 MB  the project's pure-Python needs (trimesh, meshio, rich, tyro and theirs), pytest, scikit-fem's
-#                         needs for the tests: every step but newton and app
+#   .whl/         3.9 MB  the project's pure-Python needs (trimesh, meshio, rich, tyro and theirs), pytest, scikit-fem's
+#                         needs for the tests, Ray's small needs (jsonschema, msgpack, click): every step but newton and app
 #   .whl_newton/  4.5 MB  newton 1.8.0 (the peer benchmark, on warp-lang 1.19.0) and scikit-fem (the P1 FEM reference)
 #   .whl_app/     6.2 MB  viser and what it imports that a PyTorch machine may lack: the app step
 #   .whl_ray/a, .whl_ray/b  14 MB each  Ray 2.61.0 without its Java jars, dashboard UI and libraries (rllib, data,
@@ -34,6 +34,9 @@ strip() {  # strip WHEEL PATTERN...: remove the members matching each pattern fr
 download .whl trimesh==5.2.5 meshio==5.3.5 rich==14.3.4 markdown-it-py==4.3.0 mdurl==0.1.2 pygments==2.20.0 \
   pytest==9.0.3 pluggy==1.6.0 iniconfig==2.3.0 packaging==26.2 tyro==1.0.17 docstring-parser==0.18.0 \
   typeguard==4.7.0 typing-extensions==4.15.0
+# what Ray imports that a PyTorch machine may lack (0.6 MB; carried in .whl, Ray itself in .whl_ray)
+download .whl jsonschema==4.26.0 referencing==0.37.0 rpds-py==0.30.0 attrs==26.1.0 jsonschema-specifications==2025.9.1 \
+  msgpack==1.2.4 click==8.4.0
 download .whl_newton newton==1.8.0 scikit-fem==12.0.2
 download .whl_app viser==1.1.1 msgspec==0.23.0 zstandard==0.26.0 websockets==16.1.1 imageio==2.38.2 tqdm==4.70.1
 for w in .whl_newton/newton-*.whl; do

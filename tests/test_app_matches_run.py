@@ -60,7 +60,7 @@ def test_default_demo_is_liver_1_and_autonomy_takes_it_there_as_run_does():
     from app.serve import make_app
 
     result = run_scenario(load_scenario("liver_1").with_overrides(device="cpu"))
-    assert result.success and result.initial_error_mm[0] > 30.0
+    assert result.success and result.initial_error_mm[0] > 5.0
     app = make_app(device="cpu", port=_free_port(), realtime=False)
     try:
         s = app.session

@@ -357,6 +357,7 @@ def test_an_operators_reconnect_finds_the_app_as_it_was(app, tabs):
     app.control.release_after_s = 600.0  # the reopened tab takes control back however slow this machine is
     max_iterations = s.settings.run.max_iterations
     s.update_setting("run", "max_iterations", 100000)
+    s.update_setting("run", "check_reach", False)  # a goal out of reach keeps autonomy running across the reconnect
     s.set_goal(0, s.targets[0].rest + [0.012, 0.0, 0.004])
     s.start()
     try:
@@ -385,4 +386,5 @@ def test_an_operators_reconnect_finds_the_app_as_it_was(app, tabs):
     finally:
         s.close()
         s.update_setting("run", "max_iterations", max_iterations)
+        s.update_setting("run", "check_reach", True)
         app.control.release_after_s = RELEASE_AFTER_S

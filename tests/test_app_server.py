@@ -166,6 +166,7 @@ def test_default_app_opens_on_the_paper_scale_demo_and_a_named_scene_bare():
     """No scene and no scenario: the device's default liver with liver_1's target and goal, and a status line and a
     notification that say what to do; ``--scene liver`` is the bare scene."""
     from app.serve import demo_scenario, make_app
+    from control.scenario import load_scenario
 
     assert (demo_scenario("cpu").scene, demo_scenario("cpu").device) == ("liver", "cpu")
     assert (demo_scenario("cuda").scene, demo_scenario("cuda").device) == ("liver-fine", "cuda")
@@ -173,8 +174,10 @@ def test_default_app_opens_on_the_paper_scale_demo_and_a_named_scene_bare():
     try:
         snap = demo.session.step_once()
         assert demo.session.scene.name == "liver" and len(snap.targets) == 1 and snap.target_vertices == (2161,)
-        assert 30.0 < snap.errors_mm[0] < 45.0 and snap.goals[0][2] > snap.targets[0][2] + 0.02  # up
-        assert snap.goals[0][1] > snap.targets[0][1] + 0.02  # and back
+        offset_mm = load_scenario("liver_1").targets[0].goal_offset * 1e3  # from the target at rest
+        assert abs(snap.errors_mm[0] - np.linalg.norm(offset_mm)) < 1.5
+        assert snap.goals[0][2] > snap.targets[0][2] + 0.005  # up
+        assert snap.goals[0][1] > snap.targets[0][1] + 0.005  # and back
         assert "Press Start autonomy, or drag the red goal" in snap.message
         assert demo.welcome[0] == "Paper-scale liver demo" and demo.welcome[1] == snap.message
         demo.frame()
@@ -248,14 +251,15 @@ def test_status_line_shows_the_rate_and_the_real_time_factor_and_the_switch_sets
 
 
 def test_heatmap_greys_where_the_strain_limit_does_not_apply(app):
-    """Next to a grasp or a clamp the strain limit does not apply (the peak strain on the status line leaves those tets
-    out), so the heatmap greys them instead of showing them over the limit; the scale says so."""
+    """The tissue a jaw holds (within ``Scene.jaw_radius`` of the grasp point) has a limit of its own, the jaw strain,
+    and the peak strain on the status line leaves it out, so the heatmap greys it instead of showing it over the
+    limit; the rest of the tissue is coloured; the scale says so."""
     from app.scene_view import strain_colours
 
     s = app.session
     snap = s.step_once()
     d = np.linalg.norm(s.scene.surface_vertices - s.scene.gripper_points[0], axis=1)
-    r = s.scene.strain_exclusion_radius
+    r = s.scene.jaw_radius
     assert snap.vertex_monitored.shape == (len(snap.surface),)
     assert snap.vertex_monitored[d < 0.5 * r].max() == 0.0
     assert np.median(snap.vertex_monitored[d > 2 * r]) == 1.0
@@ -263,4 +267,4 @@ def test_heatmap_greys_where_the_strain_limit_does_not_apply(app):
     full, none = strain_colours(hot, 0.2, np.ones(3)), strain_colours(hot, 0.2, np.zeros(3))
     np.testing.assert_array_equal(full, strain_colours(hot, 0.2))
     assert np.ptp(none[0, :3].astype(int)) < np.ptp(full[0, :3].astype(int))  # greyer: the channels closer together
-    assert f"within {r * 1e3:g} mm of a grasp or clamp" in app.panel.strain_scale.content
+    assert f"within {r * 1e3:g} mm of its grasp point" in app.panel.strain_scale.content

@@ -171,6 +171,7 @@ rollouts = 8
 horizon = 2
 [run]
 max_iterations = 100000
+check_reach = false
 """
 
 

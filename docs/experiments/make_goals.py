@@ -8,12 +8,14 @@ step, stopping once its peak strain reaches STRAIN_CAP_PATCH, and each target's 
 Liver and triangulation (the paper's scale): targets and goal directions are fixed beforehand by a rule, not searched:
 four surface points at and around the default grasp (under it, 12 mm toward the free anterior edge, 12 mm medial,
 12 mm lateral and up) with four retraction directions (up and toward the diaphragm, each leaning another way). For
-each, the largest goal offset of 40, 37.5, ..., 5 mm (3-D) is taken that the plant reaches by a straight drive
-(``control.reach.drive_to``) with its peak tissue strain at most STRAIN_CAP (below the strain limit, 0.2, so the
-controller keeps a margin), its jaw strain under its limit and its gripper force at most FORCE_CAP on the CPU liver,
-and within the limits on ``liver-fine``, and that the project's reach check accepts (``control.reach_check``). The
-triangulation's two goals are scaled down together (1, 0.95, ...) until the drive of both grippers reaches them
-within the same caps and the reach check accepts them.
+each, the largest goal offset of 20, 17.5, ..., 5 mm (3-D) is taken that the plant reaches by a straight drive
+(``control.reach.drive_to``) with its peak tissue strain at most STRAIN_CAP (0.16: 0.8 of the strain limit 0.2, where
+the controller's strain penalty begins, so that it keeps its margin), its jaw strain under its limit and its gripper
+force at most FORCE_CAP, on the CPU liver and on ``liver-fine`` alike, and that the project's reach check accepts on
+both (``control.reach_check``; on ``liver-fine`` with the CUDA grasp budget, ``GraspConfig.gpu()``). Beyond 20 mm no
+direction stays under the caps (``bench.liver_convergence``: 35 mm pulls reach 0.3-0.48). The triangulation's two
+goals are scaled down together (1, 0.95, ...) until the drive of both grippers reaches them within the same caps and
+the reach check accepts them, on both grids.
 
 The tissue strain counts every tissue tet outside the jaws' hold regions (``Scene.jaw_tets``); at the previous goals
 (30-40 mm, chosen when the strain 40 mm around the grasp was not measured) the tissue next to the jaw reached
@@ -33,11 +35,11 @@ from sim import configure_warp
 from sim.scenes import Scene, make_scene
 
 STRAIN_CAP_PATCH = 0.12
-STRAIN_CAP = 0.18  # the CPU liver's drive; liver-fine's must stay under the limit itself
+STRAIN_CAP = 0.16  # 0.8 x the strain limit: where the controller's strain penalty begins
 STRAIN_LIMIT = 0.2
 FORCE_CAP = 6.0  # N (limit 8 N)
 JAW_LIMIT = 0.3  # the jaw strain limit (Task.jaw_strain_limit)
-MAGNITUDES = tuple(np.arange(0.04, 0.0049, -0.0025))  # m
+MAGNITUDES = tuple(np.arange(0.02, 0.0049, -0.0025))  # m
 SCALES = tuple(np.arange(1.0, 0.19, -0.05))  # the triangulation's goal offsets, scaled together
 
 PATCH = [  # (targets (m), gripper direction, travel m)
@@ -69,7 +71,8 @@ def check(scene: Scene, vertices: list[int], offsets: np.ndarray, strain_cap: fl
     goals = plant.points(tet, w) + offsets
     task = Task(point_tet=tet, point_weights=w, goals=goals, rest_points=scene.surface_vertices[vertices],
                 strain_limit=STRAIN_LIMIT, jaw_strain_limit=JAW_LIMIT, force_limit=8.0)  # fmt: skip
-    verdict = check_reach(GraspSelector(scene, task, plant.state, GraspConfig()))
+    config = GraspConfig.gpu() if scene.name.endswith("-fine") else GraspConfig()  # the fine grids: CUDA's
+    verdict = check_reach(GraspSelector(scene, task, plant.state, config))
     r = drive_to(plant, tet, w, goals, strain_limit=strain_cap, force_limit=FORCE_CAP, jaw_strain_limit=JAW_LIMIT)
     if not verdict.reachable:
         r.why = f"reach check: {verdict.message()}"
@@ -111,7 +114,7 @@ def liver() -> None:
                 print(f"  vertex {v} {mag * 1e3:g} mm: {r.why} (strain {r.peak_strain:.3f}, jaw {r.peak_jaw:.3f}, "
                       f"{r.peak_force:.1f} N)")  # fmt: skip
                 continue
-            ok_f, rf = check(fine, [v], offset, STRAIN_LIMIT)
+            ok_f, rf = check(fine, [v], offset, STRAIN_CAP)
             if ok_f:
                 print(f"liver vertex {v} ({np.linalg.norm(coarse.surface_vertices[v] - g) * 1e3:.0f} mm from the "
                       f"grasp): goal_offset_mm = {np.round(offset[0] * 1e3, 1).tolist()} (|.| = {mag * 1e3:g} mm); "
@@ -131,7 +134,7 @@ def triangulation() -> None:
             vs.append(int(np.where((d > 0.010) & (d < 0.014))[0][0]))
         for k in SCALES:
             offsets = k * np.array(TRIANGULATION)
-            ok, r = check(scene, vs, offsets, STRAIN_CAP if name == "triangulation" else STRAIN_LIMIT)
+            ok, r = check(scene, vs, offsets, STRAIN_CAP)
             print(f"{name} targets {vs}: goal_offset_mm = {np.round(offsets * 1e3, 1).tolist()} "
                   f"(|.| = {np.round(np.linalg.norm(offsets, axis=1) * 1e3, 1).tolist()} mm): reached {ok} "
                   f"({r.why}), strain {r.peak_strain:.3f}, jaw {r.peak_jaw:.3f}, "
