@@ -160,7 +160,7 @@ def build_mesh_scene(spec: MeshSpec):
     """The ``Scene`` of a ``[mesh]`` description (module docstring). ``MeshSpecError`` / ``MeshError`` with one line
     for anything that cannot be built (a region that selects nothing names itself and the mesh's extent)."""
     from sim.builder import Attachments
-    from sim.scenes import Scene
+    from sim.scene_types import Scene
 
     placed = place_mesh(spec)
     mesh = placed.mesh
@@ -224,7 +224,7 @@ def build_mesh_scene(spec: MeshSpec):
 
 
 def _material(spec: MeshSpec):
-    from sim.scenes import Material
+    from sim.scene_types import Material
 
     return Material(youngs_modulus=spec.youngs_modulus, poisson_ratio=spec.poisson_ratio, density=spec.density,
                     damping=spec.damping)  # fmt: skip

@@ -258,7 +258,7 @@ def test_scenario_keys_identify_and_add_an_inclusion():
         "predictor": {"stiffness_scale": 0.4},
         "identification": {"enabled": True},
         "controller": {"rollouts": 12, "horizon": 3},
-        "run": {"max_iterations": 12},
+        "run": {"max_iterations": 12, "check_reach": False},  # what matters here is the estimate, not the goal
     }
     r = run_scenario(parse_scenario(data))
     ident = r.identification

@@ -304,7 +304,8 @@ def test_limit_breaches_are_named_in_the_final_line(tmp_path, capsys):
     """Plain MPPI (no safety filter) against tiny limits: the closing line names both breaches."""
     body = PATCH + TARGET + '[controller]\nvariant = "plain"\n[safety]\nstrain_limit = 0.01\nforce_limit_n = 0.01\n'
     out = tmp_path / "r.json"
-    p = in_process(capsys, "run", _toml(tmp_path, body + "[run]\nmax_iterations = 3\n"), "--out", str(out), "--quiet")
+    scenario = _toml(tmp_path, body + "[run]\nmax_iterations = 3\ncheck_reach = false\n")  # runs: no reach check
+    p = in_process(capsys, "run", scenario, "--out", str(out), "--quiet")
     last = p.stdout.strip().splitlines()[-1]
     assert p.returncode == 1 and "OVER THE SAFETY LIMITS: strain" in last and "gripper force" in last, last
     data = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON token {c}"))

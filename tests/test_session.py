@@ -508,13 +508,13 @@ def test_session_logic_on_the_device_with_the_real_controller(device):
         snap = s.step_once()
     np.testing.assert_allclose(snap.grippers[0], g0 + [0.0, 0.0, 2.2 * rate], atol=1e-6)
     s.release_gripper(0)
-    # a target near the grasp with its goal 8.5 mm up and back (in reach: the reach check lets it start); hand-over
+    # a target near the grasp with its goal 5.7 mm up and back (in reach: the reach check lets it start); hand-over
     # from the lifted state (no reset)
     V = s.scene.surface_vertices
     v = int(np.argmin(np.linalg.norm(V - (s.scene.gripper_points[0] + [-0.012, 0.0, 0.0]), axis=1)))
     assert s.add_target_vertex(v)[0]
     s.step_once()
-    s.set_goal(0, s.snapshot.targets[0] + [0.0, 0.006, 0.006])
+    s.set_goal(0, s.snapshot.targets[0] + [0.0, 0.004, 0.004])
     start = s.step_once().errors_mm[0]
     lifted = s.plant.gripper_positions()
     assert s.start_autonomy()[0]
@@ -527,10 +527,12 @@ def test_session_logic_on_the_device_with_the_real_controller(device):
             break
     assert snap.errors_mm[0] < 0.5 * start, f"{start:.1f} -> {snap.errors_mm[0]:.1f} mm"
     # retarget on the fly: the loop's goal is the new one at the next iteration, and the error is measured to it
-    s.set_goal(0, snap.goals[0] + [0.0, -0.004, 0.0])
+    s.set_goal(0, snap.goals[0] + [0.0, -0.004, -0.004])  # back where the target rested: in reach
     if s.mode != "autonomy":
-        assert s.start_autonomy()[0]
+        ok, msg = s.start_autonomy()
+        assert ok, msg
     snap = s.step_once()
+    assert snap.mode == "autonomy", snap.message
     np.testing.assert_allclose(s._auto.loop.task.goals[0], snap.goals[0])
     np.testing.assert_allclose(snap.errors_mm[0], np.linalg.norm(snap.targets[0] - snap.goals[0]) * 1e3)
     # pause, reset: back to the settled state with the grippers at their grasp; the target and its goal are kept
