@@ -267,12 +267,14 @@ def write_report(results: dict[str, list[RunResult]], p: Protocol, out_dir: Path
         f"- Liver scenes: {p.liver_scene_variant('liver')} and {p.liver_scene_variant('triangulation')} (the fine "
         "10 mm mesh is the CUDA default, the 16 mm one the CPU's).",
         "- Goals are reachable within the safety limits (`docs/experiments/make_goals.py`): the patch's were made by "
-        "driving the plant there and stopping at strain 0.15; the liver's and the triangulation's targets and "
-        "directions were fixed by a rule, and each goal is the largest (liver: 30-40 mm) that a straight drive of the "
-        "plant reaches with its strain at most 0.18 and its force at most 6 N (`control/reach.py`).",
-        "- Strain: the limit (0.2) applies to the maximum principal strain of the tissue tets at least "
-        "`Scene.strain_exclusion_radius` from grasped and clamped nodes: 20 mm on the patch, 40 mm on the liver "
-        "(where its 16 and 10 mm grids agree, `bench/results/liver_convergence/cpu2-78b9387.md`).",
+        "driving the plant there and stopping at strain 0.12; the liver's and the triangulation's targets and "
+        "directions were fixed by a rule, and each goal is the largest from 20 mm down (liver: 7.5-10 mm, "
+        "triangulation 6.4 mm) that a straight drive of the plant reaches with its tissue strain at most 0.16 and its "
+        "force at most 6 N on the 16 and 10 mm liver alike, and that the reach check accepts (`control/reach.py`, "
+        "`control/reach_check.py`).",
+        "- Strain: the limit (0.2) applies to the maximum principal strain of every tissue tet outside the jaws' hold "
+        "regions (the grasp patch and 10 mm around it: 25 mm on the liver, 21 mm on the patch) and without a clamped "
+        "node; the hold region's mean strain, the jaw strain, has a limit of its own (0.3; `docs/strain.md`).",
         f"- Improved MPPI: the plant exceeded its strain limit in {len(over)} of {len(improved)} runs"
         + (f" (worst {worst.peak_strain:.3f} against {worst.strain_limit:g})." if worst is not None else "."),
         "- Wall time counts the closed loop only (plant settling and setup excluded); iteration time includes "

@@ -188,7 +188,7 @@ class Plant:
 class JawStrain:
     """Each jaw's strain: the volume mean of the tets' maximum principal strain over its hold region
     (``Model.tet_jaw_np``; ``Scene.jaw_tets``). The mean over a region of fixed size converges as the mesh is
-    refined where the largest tet strain next to a rigid grasp does not (docs/experiments/jaw_strain.md)."""
+    refined where the largest tet strain next to a rigid grasp does not (docs/strain.md)."""
 
     def __init__(self, model) -> None:
         jaw = model.tet_jaw_np if model.tet_jaw_np is not None else np.full(model.num_tets, -1)

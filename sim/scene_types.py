@@ -47,7 +47,7 @@ class Scene:
     # grasp_radius + hold_margin of the grasp point (the contact patch and one ring of the fine grid). Its strain is
     # the jaw strain (a volume mean: next to a rigid grasp the tets' own strain is singular and grows as the mesh is
     # refined, the mean over a region of fixed size converges); every other tissue tet counts in the tissue strain
-    # (docs/experiments/jaw_strain.md: the liver's 16, 10 and 7 mm grids)
+    # (docs/strain.md: the liver's 16, 10 and 7 mm grids)
     hold_margin: float = 0.01
     # Gauss-Seidel colouring of tets and attachments (sim.mesh.COLOURINGS): the order of the projections
     colouring: str = DEFAULT_COLOURING
