@@ -8,7 +8,12 @@ x = y = 0 and its lowest point is at z = 0 (where the support plane is by defaul
 A tie (``[[mesh.ties]]``) is built as the shipped liver's ligament is (``sim.scenes._ligament``): a strip one cell
 thick on a grid of the mesh's resolution, from the tied nodes' lowest point up by ``thickness``, over their
 footprint widened by ``overhang``, ``stiffness_factor`` times the tissue's E, its rim clamped (the body wall);
-each tied node is attached to the strip tet around it by an eq. 6 attachment.
+each tied node is attached to the strip tet around it by an eq. 6 attachment. A tie with ``strip_group`` takes its
+strip from the file instead (the tets of that gmsh group; the shipped liver's, whose strip follows the analytic
+outline: assets/make_liver.py); its nodes are not tissue and ``[[mesh.fixed]]`` clamps it.
+
+A tet file may name its display surface (``surface``: drawn, and embedded in the tets; the same unit, axes and
+placement as the mesh); else its boundary faces are drawn.
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ _CACHE_SIZE = 4
 @dataclass
 class PlacedMesh:
     """The tissue's tet mesh in the scene frame, its file's groups (name -> node indices of ``mesh``), the quality
-    report and the resolution used (m; None for a tet file)."""
+    report and the resolution used (m; a tet file's: its ``resolution_mm`` as given, else None)."""
 
     mesh: TetMesh
     groups: dict[str, np.ndarray]
@@ -99,7 +104,7 @@ def place_mesh(spec: MeshSpec) -> PlacedMesh:
     try:
         st = os.stat(spec.file)
         key = (str(spec.file.resolve()), st.st_mtime_ns, st.st_size, spec.unit, spec.up, spec.rotation_deg,
-               spec.origin, spec.translation, spec.resolution, spec.tetrahedraliser)  # fmt: skip
+               spec.origin, spec.translation, spec.resolution, spec.tetrahedraliser, spec.surface)  # fmt: skip
     except OSError:
         key = None
     if key is not None and key in _CACHE:
@@ -122,7 +127,10 @@ def _place(raw: RawMesh, spec: MeshSpec) -> PlacedMesh:
     used = np.unique(raw.tets) if raw.is_volume else np.unique(raw.triangles)
     pts = (raw.points * spec.unit) @ R.T
     _check_size(pts[used], spec)
-    pts = pts + _placement(pts[used], spec)
+    shift = _placement(pts[used], spec)
+    pts = pts + shift
+    if spec.surface is not None and not raw.is_volume:
+        raise MeshSpecError(f"mesh.surface names a display surface for a tet file; {name} is a surface (it is its own)")
     if raw.is_volume:
         nodes, tets = compact(pts, raw.tets)
         remap = np.full(len(pts), -1)
@@ -134,7 +142,9 @@ def _place(raw: RawMesh, spec: MeshSpec) -> PlacedMesh:
         if np.all(signed_volumes(nodes, tets) < 0):
             tets = orient_tets(nodes, tets)
         groups = {k: remap[v][remap[v] >= 0] for k, v in raw.groups.items()}
-        return PlacedMesh(TetMesh(nodes, tets), groups, quality(nodes, tets, float("nan"), "file"), None, raw.format)
+        sv, sf = _display_surface(spec, R, shift) if spec.surface is not None else (None, None)
+        return PlacedMesh(TetMesh(nodes, tets, sv, sf), groups, quality(nodes, tets, float("nan"), "file"),
+                          spec.resolution, raw.format)  # fmt: skip
     verts, faces = compact(pts, raw.triangles)
     h = spec.resolution
     if h is None:
@@ -155,6 +165,24 @@ def _place(raw: RawMesh, spec: MeshSpec) -> PlacedMesh:
     return PlacedMesh(mesh, groups, report, h, raw.format)
 
 
+def _display_surface(spec: MeshSpec, R: np.ndarray, shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The display surface file's vertices (V, 3) m in the scene frame (the mesh's unit, rotation ``R`` and
+    placement ``shift`` (3,) m) and faces (S, 3), vertices in the file's order (not merged)."""
+    import trimesh
+
+    from sim.mesh_formats import quiet
+
+    try:
+        with quiet():
+            surf = trimesh.load(spec.surface, force="mesh", process=False)
+        v, f = np.asarray(surf.vertices, float), np.asarray(surf.faces, np.int64)
+    except Exception as e:  # any reader failure is one line
+        raise MeshSpecError(f"mesh.surface {spec.surface.name}: not a readable triangle surface ({e})") from None
+    if len(v) == 0 or len(f) == 0:
+        raise MeshSpecError(f"mesh.surface {spec.surface.name} has no triangles")
+    return (v * spec.unit) @ R.T + shift, f
+
+
 # ---------------------------------------------------------------------------------------------------- the scene
 def build_mesh_scene(spec: MeshSpec):
     """The ``Scene`` of a ``[mesh]`` description (module docstring). ``MeshSpecError`` / ``MeshError`` with one line
@@ -172,16 +200,30 @@ def build_mesh_scene(spec: MeshSpec):
             mask = r.region.tets(nodes, tets, placed.groups)
             scale[mask] = r.factor if r.factor is not None else r.youngs_modulus / spec.youngs_modulus
         fixed = [r.nodes(nodes, placed.groups) for r in spec.fixed]
+        body = np.zeros(len(tets), bool)  # tets of strips in the file (not tissue)
+        for t in spec.ties:
+            if t.strip_group is not None:
+                body |= _group_tets(tets, placed.groups, t)
+        tissue = np.setdiff1d(np.arange(n), tets[body])
         strips = [_tie_strip(nodes, t.region.nodes(nodes, placed.groups), t, placed.resolution or _cell(nodes, tets),
-                             t.region.name) for t in spec.ties]  # fmt: skip
+                             t.region.name) if t.strip_group is None else
+                  _file_strip(nodes, tets, placed.groups, t, t.region.nodes(nodes, placed.groups, tissue))
+                  for t in spec.ties]  # fmt: skip
     except RegionError as e:
         raise MeshSpecError(str(e)) from None
-    anchors = [nodes[f].mean(axis=0) for f in fixed]
+    # drawn anchors: where the tissue is clamped (the mean of each fixed region's tissue nodes; not a strip's rim)
+    anchors = [nodes[np.intersect1d(f, tissue)].mean(axis=0) for f in fixed if len(np.intersect1d(f, tissue))]
     all_nodes, all_tets, all_scale = [nodes], [tets], [scale]
     att = [Attachments()]
     fixed_all = list(fixed)
     offset = n
     for s_nodes, s_tets, tied, tet, w, clamped, factor in strips:
+        if s_nodes is None:  # a strip of the file: s_tets (St,) bool of the mesh's tets
+            scale[s_tets] = factor
+            att.append(Attachments(nodes_a=np.repeat(tied[:, None], 4, axis=1),
+                                   weights_a=np.tile([1.0, 0.0, 0.0, 0.0], (len(tied), 1)),
+                                   nodes_b=tets[s_tets][tet], weights_b=w))  # fmt: skip
+            continue
         all_nodes.append(s_nodes)
         all_tets.append(s_tets + offset)
         all_scale.append(np.full(len(s_tets), factor))
@@ -193,7 +235,6 @@ def build_mesh_scene(spec: MeshSpec):
     attachments = Attachments(*(np.concatenate([getattr(a, f) for a in att]) for f in
                                 ("nodes_a", "weights_a", "nodes_b", "weights_b")))  # fmt: skip
     fixed_nodes = np.unique(np.concatenate(fixed_all)) if fixed_all else np.zeros(0, int)
-    tissue = np.arange(n)
     full = TetMesh(np.concatenate(all_nodes), np.concatenate(all_tets), mesh.surface_vertices, mesh.surface_faces)
     if full.surface_vertices is None:  # a tet file: its boundary is the display surface
         faces = boundary_faces(tets)
@@ -263,10 +304,33 @@ def _tie_strip(nodes: np.ndarray, tied: np.ndarray, tie: Tie, cell: float, name:
     return s_nodes, s_tets, tied[inside], tet[inside], w[inside], np.flatnonzero(rim), tie.stiffness_factor
 
 
+def _group_tets(tets: np.ndarray, groups: dict[str, np.ndarray], tie: Tie) -> np.ndarray:
+    """(T,) bool: the tets of a tie's ``strip_group`` (all of whose nodes are in the group)."""
+    if tie.strip_group not in groups:
+        have = ", ".join(sorted(groups)) or "none"
+        raise MeshSpecError(f"{tie.region.name}: strip_group {tie.strip_group!r} is not in the mesh file (its groups: "
+                            f"{have})")  # fmt: skip
+    mask = np.all(np.isin(tets, groups[tie.strip_group]), axis=1)
+    if not mask.any():
+        raise MeshSpecError(f"{tie.region.name}: strip_group {tie.strip_group!r} holds no tet of the mesh")
+    return mask
+
+
+def _file_strip(nodes: np.ndarray, tets: np.ndarray, groups: dict, tie: Tie, tied: np.ndarray) -> tuple:
+    """A tie to a strip of the file: (None, its tets (T,) bool, the tied tissue nodes (A,) inside it, the strip tets
+    holding them (A,, indices among the strip's) and weights (A, 4), None, the stiffness factor)."""
+    mask = _group_tets(tets, groups, tie)
+    tet, w = barycentric(nodes[tied], nodes, tets[mask])
+    inside = w.min(axis=1) > -1e-6
+    if not inside.any():
+        raise MeshSpecError(f"{tie.region.name}: no selected node lies in strip_group {tie.strip_group!r}")
+    return None, mask, tied[inside], tet[inside], w[inside], None, tie.stiffness_factor
+
+
 def scene_from_description(path) -> object:
     """The Scene of a scene description: a TOML file with a ``[mesh]`` section and, optionally, ``[[grippers]]``
-    ``point_mm = [x, y, z]`` (the scene's default grasps; a scenario's own grippers replace them). The shipped
-    ``assets/patch.toml`` is one (``sim.scenes.make_scene("patch")``)."""
+    ``point_mm = [x, y, z]`` or ``point = [x, y, z]`` (m) (the scene's default grasps; a scenario's own grippers
+    replace them). The shipped ``assets/patch.toml`` and ``assets/liver.toml`` are ones (``sim.scenes.make_scene``)."""
     import sys
     from pathlib import Path
 
@@ -283,11 +347,15 @@ def scene_from_description(path) -> object:
         raise MeshSpecError(f"{path.name}: a scene description has [mesh] and [[grippers]] (point_mm) only; "
                             f"found {', '.join(unknown) or 'no [mesh]'}")  # fmt: skip
     scene = build_mesh_scene(parse_mesh_spec(data["mesh"], path.parent))
-    points = [g.get("point_mm") for g in data.get("grippers", [])]
-    if points:
-        if not all(isinstance(p, list) and len(p) == 3 for p in points):
-            raise MeshSpecError(f"{path.name}: grippers need point_mm = [x, y, z]")
-        scene = scene.with_grippers(np.array(points, float) * 1e-3)
+    grippers = data.get("grippers", [])
+    if grippers:
+        ok = all(isinstance(g, dict) and len(g) == 1 and isinstance(g.get("point_mm", g.get("point")), list)
+                 and len(g.get("point_mm", g.get("point"))) == 3 for g in grippers)  # fmt: skip
+        if not ok:
+            raise MeshSpecError(f"{path.name}: grippers need point_mm = [x, y, z] or point = [x, y, z] (m)")
+        points = [np.array(g["point_mm"], float) * 1e-3 if "point_mm" in g else np.array(g["point"], float)
+                  for g in grippers]  # fmt: skip
+        scene = scene.with_grippers(np.array(points))
     return scene
 
 
@@ -296,6 +364,7 @@ def mesh_report(spec: MeshSpec) -> str:
     tetrahedralisation's quality report (``sim.tetra.TetQuality``)."""
     placed = place_mesh(spec)
     size = np.ptp(placed.mesh.nodes, axis=0) * 1e3
-    how = f"tetrahedralised at {placed.resolution * 1e3:g} mm" if placed.resolution is not None else "its own tets"
+    tet_file = placed.quality.method == "file"
+    how = "its own tets" if tet_file else f"tetrahedralised at {placed.resolution * 1e3:g} mm"
     return (f"mesh {spec.file.name} ({placed.source}, unit {spec.unit_text}, up {spec.up}): "
             f"{' x '.join(f'{s:.0f}' for s in size)} mm, {how}: {placed.quality.line()}")  # fmt: skip

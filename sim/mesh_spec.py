@@ -7,7 +7,8 @@
     rotation_deg = [0, 0, 0]     # then turned about x, y, z (extrinsic, degrees)
     origin = "centred"           # "centred": bounding box centred on x = y = 0, lowest point at z = 0; "file"
     translation_mm = [0, 0, 0]   # then moved
-    resolution_mm = 12           # tet size for a surface file (default: about 1500 tets)
+    resolution_mm = 12           # tet size for a surface file (default: about 1500 tets); a tet file's grid spacing
+    surface = "organ.obj"        # a tet file's display surface (default: its boundary), placed as the mesh is
     tetrahedraliser = "auto"     # auto, grid or ftetwild (sim.tetra)
     youngs_modulus = 5000.0      # Pa;  poisson_ratio, density (kg/m^3), damping (1/s) likewise
     grasp_radius_mm = 15         # surface nodes this close to a grasp point are held by its gripper
@@ -26,6 +27,8 @@
     thickness_mm = 6             # the strip's thickness, overhang_mm beyond the tied nodes, its E = factor x E
     overhang_mm = 20
     stiffness_factor = 2.0
+    # or strip_group = "ligament": the strip is the file's tets of that gmsh group (no strip is built; clamp it
+    # with [[mesh.fixed]]), stiffness_factor x E; its nodes are not tissue (not grasped, no targets in them)
 
     [mesh.support]               # a plane z = height_mm the tissue rests on (friction: Coulomb coefficient)
     height_mm = 0.0              # default: the mesh's lowest point; enabled = false for none
@@ -53,10 +56,10 @@ UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
 ORIGINS = ("centred", "file")
 MESH_KEYS = ("file", "name", "unit", "up", "rotation_deg", "origin", "translation_mm", "resolution_mm",
-             "tetrahedraliser", "youngs_modulus", "poisson_ratio", "density", "damping", "grasp_radius_mm",
+             "surface", "tetrahedraliser", "youngs_modulus", "poisson_ratio", "density", "damping", "grasp_radius_mm",
              "workspace_mm", "planar", "regions", "fixed", "ties", "support")  # fmt: skip
 REGION_KEYS = ("youngs_modulus", "stiffness_factor")
-TIE_KEYS = ("thickness_mm", "overhang_mm", "stiffness_factor")
+TIE_KEYS = ("thickness_mm", "overhang_mm", "stiffness_factor", "strip_group")
 SUPPORT_KEYS = ("enabled", "height_mm", "friction")
 _NUM = (int, float)
 
@@ -78,6 +81,7 @@ class Tie:
     thickness: float = 0.006  # m
     overhang: float = 0.02  # m
     stiffness_factor: float = 2.0  # strip E / tissue E
+    strip_group: str | None = None  # the strip is the file's tets of this group (None: a strip is built)
 
 
 @dataclass(frozen=True)
@@ -99,7 +103,9 @@ class MeshSpec:
     rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     origin: str = "centred"
     translation: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m
-    resolution: float | None = None  # m; None: about 1500 tets
+    resolution: float | None = None  # m; None: about 1500 tets (a surface file), estimated (a tet file)
+    surface: Path | None = None  # a tet file's display surface (None: its boundary faces)
+    surface_text: str = ""  # ``surface`` as given
     tetrahedraliser: str = "auto"
     youngs_modulus: float = 5e3  # Pa
     poisson_ratio: float = 0.45
@@ -124,15 +130,7 @@ class MeshSpec:
     def to_toml(self, relative_to: Path | None = None) -> dict:
         """The ``[mesh]`` table that reproduces this spec (lengths in mm; ``file`` relative to ``relative_to``, the
         folder the scenario is written to, where it can be)."""
-        f = self.file.resolve()
-        if relative_to is not None:
-            try:
-                text = str(f.relative_to(Path(relative_to).resolve()))
-            except ValueError:
-                text = str(f)
-        else:
-            text = self.file_text or str(f)
-        out: dict = {"file": text}
+        out: dict = {"file": _path_text(self.file, self.file_text, relative_to)}
         if self.name:
             out["name"] = self.name
         out["unit"] = self.unit_text if self.unit_text in UNITS else self.unit
@@ -144,6 +142,8 @@ class MeshSpec:
             out["translation_mm"] = [round(t * 1e3, 6) for t in self.translation]
         if self.resolution is not None:
             out["resolution_mm"] = round(self.resolution * 1e3, 6)
+        if self.surface is not None:
+            out["surface"] = _path_text(self.surface, self.surface_text, relative_to)
         out["tetrahedraliser"] = self.tetrahedraliser
         out.update(youngs_modulus=self.youngs_modulus, poisson_ratio=self.poisson_ratio, density=self.density,
                    damping=self.damping, grasp_radius_mm=round(self.grasp_radius * 1e3, 6))  # fmt: skip
@@ -158,14 +158,25 @@ class MeshSpec:
         if self.fixed:
             out["fixed"] = [region_to_toml(r) for r in self.fixed]
         if self.ties:
-            out["ties"] = [{**region_to_toml(t.region), "thickness_mm": round(t.thickness * 1e3, 6),
-                            "overhang_mm": round(t.overhang * 1e3, 6), "stiffness_factor": t.stiffness_factor}
-                           for t in self.ties]  # fmt: skip
+            out["ties"] = [{**region_to_toml(t.region), **({"strip_group": t.strip_group} if t.strip_group else
+                            {"thickness_mm": round(t.thickness * 1e3, 6), "overhang_mm": round(t.overhang * 1e3, 6)}),
+                            "stiffness_factor": t.stiffness_factor} for t in self.ties]  # fmt: skip
         s = self.support
         out["support"] = {"enabled": s.enabled, "friction": s.friction}
         if s.height is not None:
             out["support"]["height_mm"] = round(s.height * 1e3, 6)
         return out
+
+
+def _path_text(path: Path, text: str, relative_to: Path | None) -> str:
+    """A file key as written back: relative to ``relative_to`` where it can be, else as given (or absolute)."""
+    f = path.resolve()
+    if relative_to is not None:
+        try:
+            return str(f.relative_to(Path(relative_to).resolve()))
+        except ValueError:
+            return str(f)
+    return text or str(f)
 
 
 # ---------------------------------------------------------------------------------------------------- parsing
@@ -253,7 +264,7 @@ def parse_mesh_spec(table, base_dir: Path | None = None) -> MeshSpec:
         allowed = ", ".join(TETRAHEDRALISERS)
         raise MeshSpecError(f"mesh.tetrahedraliser = {method!r} is not allowed: use one of {allowed}")
     res = _number(table, "resolution_mm", name, *RESOLUTION_RANGE_MM, None)
-    for key in ("name",):
+    for key in ("name", "surface"):
         if key in table and not isinstance(table[key], str):
             raise MeshSpecError(f"mesh.{key} must be a string, got {table[key]!r}")
     ws = _vector(table, "workspace_mm", name, 6)
@@ -277,6 +288,8 @@ def parse_mesh_spec(table, base_dir: Path | None = None) -> MeshSpec:
         unit=unit, unit_text=unit_text, up=up, rotation_deg=_vector(table, "rotation_deg", name) or (0.0, 0.0, 0.0),
         origin=origin, translation=tuple(np.array(_vector(table, "translation_mm", name) or (0, 0, 0)) * 1e-3),
         resolution=None if res is None else res * 1e-3, tetrahedraliser=method,
+        surface=resolve_file(table["surface"], base_dir) if table.get("surface") else None,
+        surface_text=table.get("surface", ""),
         youngs_modulus=_number(table, "youngs_modulus", name, e_lo, e_hi, 5e3),
         poisson_ratio=_number(table, "poisson_ratio", name, 0.0, POISSON_RATIO_MAX, 0.45, lo_open=True),
         density=_number(table, "density", name, 1.0, 1e5, 1060.0),
@@ -299,6 +312,16 @@ def _stiff_region(t: dict, name: str) -> StiffRegion:
 
 def _tie(t: dict, name: str) -> Tie:
     region = parse_region(t, name, TIE_KEYS)
+    group = t.get("strip_group")
+    if group is not None:
+        if not isinstance(group, str) or not group:
+            raise MeshSpecError(f"{name}.strip_group must be a group name of the mesh file, got {group!r}")
+        built = [k for k in ("thickness_mm", "overhang_mm") if k in t]
+        if built:
+            raise MeshSpecError(f"{name}: {built[0]} sizes a strip that is built; with strip_group the strip is "
+                                "the file's")  # fmt: skip
+        factor = _number(t, "stiffness_factor", name, 0.0, 1000.0, 2.0, lo_open=True)
+        return Tie(region, stiffness_factor=factor, strip_group=group)
     return Tie(region, thickness=_number(t, "thickness_mm", name, 0.5, 100.0, 6.0) * 1e-3,
                overhang=_number(t, "overhang_mm", name, 0.0, 500.0, 20.0) * 1e-3,
                stiffness_factor=_number(t, "stiffness_factor", name, 0.0, 1000.0, 2.0, lo_open=True))  # fmt: skip

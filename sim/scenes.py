@@ -139,6 +139,7 @@ def liver_scene(cell: float = dim.LIVER_CELL, name: str = "liver") -> Scene:
     edge is clamped. Everything else rests on the support (friction 0.3), free to lift and retract.
 
     ``cell``: tet grid spacing (m). Frame: ``sim.dimensions``. One gripper on the right lobe's anterior side.
+    ``make_scene("liver")`` builds it from assets/liver.toml (tests/test_scene_descriptions.py: the same model).
     """
     mesh, strip, att, scale, strip_clamped = _liver_parts(cell)
     nodes = mesh.nodes
@@ -202,6 +203,11 @@ def mesh_scene(path: str | Path) -> Scene:
     )
 
 
+# the shipped scenes described with the [mesh] keys (assets/*.toml; tests/test_scene_descriptions.py: the same Model
+# arrays as patch_scene, liver_scene and triangulation_scene, and the same settled positions bit for bit on the CPU);
+# ``liver@<mm>mm`` is built here (its tet file would have to be written for every resolution)
+DESCRIPTIONS = {"patch": "patch.toml", "liver": "liver.toml", "liver-fine": "liver_fine.toml",
+                "triangulation": "triangulation.toml", "triangulation-fine": "triangulation_fine.toml"}  # fmt: skip
 FINE_VARIANTS = {"liver": "liver-fine", "triangulation": "triangulation-fine"}
 
 
@@ -221,12 +227,12 @@ def _liver_family(base: str, cell: float, name: str) -> Scene:
 
 
 def make_scene(name_or_path: str) -> Scene:
-    """A scene by name (``SCENE_NAMES``), a liver scene at another resolution (``liver@12mm``,
-    ``triangulation@8mm``: the tet grid spacing in mm, 3 to 50), or from a mesh file path."""
-    if name_or_path == "patch":  # described with the [mesh] keys (assets/patch.toml): the same model as patch_scene()
+    """A scene by name (``SCENE_NAMES``: from its description, ``DESCRIPTIONS``), a liver scene at another resolution
+    (``liver@12mm``, ``triangulation@8mm``: the tet grid spacing in mm, 3 to 50), or from a mesh file path."""
+    if name_or_path in DESCRIPTIONS:  # described with the [mesh] keys: the same models as the builders here
         from sim.mesh_scene import scene_from_description
 
-        return scene_from_description(ASSET_DIR / "patch.toml")
+        return scene_from_description(ASSET_DIR / DESCRIPTIONS[name_or_path])
     for base in ("liver", "triangulation"):
         if name_or_path == base:
             return _liver_family(base, dim.LIVER_CELL, base)
