@@ -123,7 +123,8 @@ class Panel:
         self._plot_key: tuple = ()
         self._status_shown = ""
         self._plotted_version = -1
-        self._goal_edit = 0.0
+        self._goal_edit = 0.0  # monotonic time of a tab's last edit of the goal box
+        self._box_written = self.goal_mm.update_timestamp  # the goal box's, after the panel last wrote it
         self.err_plot = None
         self.cmd_plot = None
         self._bind(on_scene_change, on_heatmap, on_record)
@@ -205,12 +206,15 @@ class Panel:
 
         @self.goal_mm.on_update
         def _(event) -> None:
+            if event.client is None:  # the panel showing the session's goal (viser calls back on the server's writes)
+                return
             self._goal_edit = time.monotonic()
             q, _ = session.set_goal(int(self.target_index.value) - 1, np.asarray(self.goal_mm.value) * 1e-3)
 
         @self.target_index.on_update
         def _(_) -> None:
             self._goal_edit = 0.0
+            self._box_written = self.goal_mm.update_timestamp  # show the new target's goal at once
 
         @self.scene.on_update
         def _(event) -> None:
@@ -279,6 +283,25 @@ class Panel:
             f"{snap.message}"
         )
 
+    def _sync_goal_box(self) -> None:
+        """The goal box shows the selected target's goal as the session has it now (a goal dragged by its gizmo, or
+        clamped), not the snapshot's, which lags by seconds while the loop thread is busy: a stale goal written
+        here went back to the session as an edit (viser 1.1.1 calls the box's callback on the server's own
+        writes), undoing the user's. Nothing is written within 2 s of a tab's edit, nor while one is on its way:
+        viser sets the box's value (and its ``update_timestamp``) before the callback that applies it runs."""
+        k = int(self.target_index.value) - 1
+        box = self.goal_mm
+        pending = box.update_timestamp != self._box_written and time.time() - box.update_timestamp < 2.0
+        if pending or time.monotonic() - self._goal_edit <= 2.0:
+            return
+        targets = self.session.targets
+        if not 0 <= k < len(targets):
+            return
+        shown = tuple(round(float(x) * 1e3, 2) for x in targets[k].goal)
+        if shown != tuple(box.value):
+            box.value = shown
+            self._box_written = box.update_timestamp
+
     def end_scoring(self) -> None:
         """Close the "scoring candidate grasps..." spinners (a suggestion's outcome is being shown)."""
         while self._scoring:
@@ -292,11 +315,7 @@ class Panel:
         text = self.status_text(snap)
         if text != self._status_shown:
             self.status.content = self._status_shown = text
-        k = int(self.target_index.value) - 1
-        if 0 <= k < len(snap.goals) and time.monotonic() - self._goal_edit > 2.0:
-            shown = tuple(round(float(x) * 1e3, 2) for x in snap.goals[k])
-            if shown != tuple(self.goal_mm.value):
-                self.goal_mm.value = shown
+        self._sync_goal_box()
         self._update_grasps(snap)
         if snap.version == self._plotted_version:
             return

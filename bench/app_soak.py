@@ -16,7 +16,8 @@ reached when the next goal came, with the error left); how control came back aft
 tab's control line said; tracebacks in the server's log and errors in the pages. A table goes to stdout at the end
 (and ``--out``: JSON) with the issue's criteria, each pass or fail: resident memory growth under 5 % after the first
 minute of autonomy, no exception in the server's log (nor in the pages), every goal either reached or refused with
-its reason (a goal the next one overtook while autonomy still ran toward it is neither: it fails this), every reopened
+its reason (a goal the next one overtook while autonomy still ran toward it is neither: it fails this; so does an
+edit the app lost, its goal box showing another goal at the end of the goal's time), every reopened
 tab back in control, every observer watching, and the soak run to its end (a server that dies, or a script error,
 ends the soak early and fails it; the figures up to then are still written).
 
@@ -247,6 +248,14 @@ class Soak:
             errs = last["errors_mm"] if last else []
             rec.update(outcome="not reached", after_s=round(self.now() - t_set, 1),
                        reason=f"next goal came: mode {last['mode'] if last else '?'}, error {errs} mm")  # fmt: skip
+        # the goal the app has now (its box shows the session's goal): an edit it lost makes "reached" (or "already
+        # within tolerance") about another goal
+        app_goal = self.read_goal(page)
+        rec["app_goal_mm"] = [round(float(x), 2) for x in app_goal]
+        if np.abs(app_goal - goal_mm).max() > 0.05:
+            rec.update(app_outcome=rec["outcome"], outcome="edit lost",
+                       reason=f"the app's goal is {rec['app_goal_mm']} mm, not the one typed; the app said: "
+                              f"{rec['outcome']}: {rec['reason']}")  # fmt: skip
         self.goals.append(rec)
         print(f"[{self.now():6.0f} s] goal {label} {rec['goal_mm']} mm: {rec['outcome']} after {rec['after_s']} s, "
               f"error {rec['error_mm_at_set']} -> smallest {rec['error_mm_min']} mm ({rec['reason'][:100]})",
