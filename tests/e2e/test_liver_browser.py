@@ -160,7 +160,7 @@ def _drag_goal_to(page, to: np.ndarray, ext: float, grip0: np.ndarray, waits: Wa
                              f"{np.round(to * 1e3, 1).tolist()} mm (screenshot {shot})")  # fmt: skip
 
 
-def test_liver_pick_drag_goal_35mm_autonomy_takes_it_there(browser, liver_server, tmp_path):
+def test_liver_pick_drag_goal_autonomy_takes_it_there(browser, liver_server, tmp_path):
     from sim.scenes import make_scene
 
     url, waits = liver_server
@@ -187,10 +187,10 @@ def test_liver_pick_drag_goal_35mm_autonomy_takes_it_there(browser, liver_server
         # drag the goal DRAG_MM up (+z, its arrow) and DRAG_MM back (+y, its xy plane's square) with its gizmo
         goal0 = np.array(page.evaluate(GOAL_DRAWN, "/goals/0"))
         _drag_goal_to(page, goal0 + DRAG_MM * 1e-3 * np.array([0.0, 1.0, 1.0]), ext, grip0, waits)
-        wait_error_above(page, 7.0, waits.page)
+        wait_error_above(page, 5.0, waits.page)  # the target sits a little off its display vertex: not all 9.2 mm
         moved = np.array(page.evaluate(GOAL_DRAWN, "/goals/0")) - goal0
         start_error = _errors(page)[0]
-        assert np.linalg.norm(moved) > 0.007 and start_error > 7.0, (moved, start_error)
+        assert np.linalg.norm(moved) > 0.007 and start_error > 5.0, (moved, start_error)
 
         # hand over to MPPI: the reported error falls below the tolerance (or below half its start, on a slow machine)
         page.get_by_role("button", name="Start autonomy").click()
