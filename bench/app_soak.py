@@ -63,8 +63,10 @@ GOAL_INPUTS = """(label) => {
 # that starts and then stops (the iteration limit, no progress, held at the strain limit) is "stopped", with its reason
 REFUSED = re.compile(r"Cannot start|did not start|refus", re.I)
 GROWTH_LIMIT_PCT = 5.0  # the issue's criterion
-# a line of the server's log that reports a fault (the server prints tracebacks; viser and asyncio log errors)
-FAULT = re.compile(r"traceback|error|exception", re.I)
+# a line of the server's log that reports a fault: a traceback, an exception's line (ValueError: ..., "Exception in
+# callback"), a logged ERROR, asyncio's "exception was never retrieved"; not a word in a report (the mesh's quality
+# line says "volume error n/a")
+FAULT = re.compile(r"Traceback|\w*(Error|Exception)\b|\bERROR\b|\bexception\b")
 TARGET_POSITION = """() => { const o = window.__viserMutable && window.__viserMutable.nodeRefFromName['/targets/0'];
   return o ? [o.position.x, o.position.y, o.position.z] : null; }"""
 NOTIFICATIONS = """() => [...document.querySelectorAll('.mantine-Notification-root')].map(n => n.innerText.trim())"""
