@@ -121,10 +121,15 @@ def summarize(records: list[dict]) -> dict:
             entry["oracle"] = {**best, "runs": runs}
         else:
             entry[group] = outcome
-    for entry in tasks.values():  # the oracle's search includes the preselected grasp and the project's choice
-        for other in ("preselected", "project"):
-            if "oracle" in entry and entry.get(other, {}).get("solved") and not entry["oracle"]["solved"]:
-                entry["oracle"] = {**entry[other], "runs": entry["oracle"]["runs"], "from": other}
+    for entry in tasks.values():  # the oracle's search includes the preselected grasp and the project's choice (its
+        for other in ("preselected", "project"):  # own runs stop at a task's first success, so it may have none)
+            if entry.get(other, {}).get("solved") and not entry.get("oracle", {}).get("solved"):
+                entry["oracle"] = {
+                    **entry[other],
+                    "select_s": None,
+                    "runs": entry.get("oracle", {}).get("runs", 0),
+                    "from": other,
+                }
     totals = {}
     for s in STRATEGIES:
         rows = [t[s] for t in tasks.values() if s in t]
