@@ -1,11 +1,11 @@
 """Reach in the app: each target's reachable region (``control.reach_check.ReachRegion``) for the goal markers, and
 the reach check before autonomy starts (``control.reach_check.check_reach``).
 
-A region is computed one target at a time while the tissue rests (a few seconds on the 2-core CPU, half a second on
-CUDA), for the grasp and the tissue state of that moment; in the app on a worker thread of its own (``background``),
-so that the page stays live meanwhile (the selector copies the tissue state first, in the loop thread). A new grasp,
-a new scene, a reset or an autonomy run makes the regions stale (a region finished after that is dropped).
-The goal marker of a target is green while its goal lies inside the region, red outside it, and keeps
+A region is computed one target at a time while the tissue rests (a few seconds on the 2-core CPU, a quarter of a
+second on CUDA), for the grasp and the tissue state of that moment; in the app on the CPU on a worker thread of its
+own (``background``), so that the page stays live meanwhile (the selector copies the tissue state first, in the loop
+thread). A new grasp, a new scene, a reset or an autonomy run makes the regions stale (a region finished after that
+is dropped). The goal marker of a target is green while its goal lies inside the region, red outside it, and keeps
 its colour while the region is being computed. Units: SI.
 """
 

@@ -304,7 +304,7 @@ def make_app(scene: str | None = None, *, device: str | None = None, host: str =
         settings = loop_settings({**sets, "run": {**sets.get("run", {}), "device": device or sim.default_device()}})
     try:
         session = Session(scene, settings=settings, realtime=realtime, plant_factory=_plant_factory(setup),
-                          reach_in_background=True,
+                          reach_in_background=not str(settings.run.device).startswith("cuda"),
                           grasp=setup.grasp if setup is not None else None)  # fmt: skip
     except (ValueError, OSError) as e:
         raise SystemExit(f"error: cannot load scene {getattr(scene, 'name', scene)!r}: {e}") from None

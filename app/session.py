@@ -72,8 +72,9 @@ class Session:
             check (``app/reach_view.py``): a goal out of reach is refused with the reason, and grasps are suggested
             (a plant that is not a ``control.Plant`` is not checked).
         grasp: "Suggest grasp"'s selector settings (default: the device's, ``GraspConfig.for_device``).
-        reach_in_background: compute the reachable regions on a worker thread (the app: the page stays live
-            meanwhile); off, in the loop thread (deterministic: what the tests step through).
+        reach_in_background: compute the reachable regions on a worker thread (the app on the CPU, where a region
+            takes seconds: the page stays live meanwhile); off, in the loop thread (on CUDA, where it takes a quarter
+            of a second and a second thread's launches could meet the controller's graph capture; and the tests).
 
     The controller (and "Suggest grasp") knows the tissue as ``scene`` is, with the plant's material: a plant
     factory may give the plant more than that (a stiff inclusion), which then stays hidden from them.
