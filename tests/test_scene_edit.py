@@ -10,6 +10,7 @@ import pytest
 
 from app.mesh_flags import MeshFlags
 from sim.geometry import ASSET_DIR
+from tests.test_app_server import _click
 
 KIDNEY = MeshFlags(mesh=ASSET_DIR / "kidney_cm_yup.obj", unit="cm", up="y", resolution_mm=10.0)
 
@@ -23,10 +24,6 @@ def app():
     a.frame()
     yield a
     a.server.stop()
-
-
-def _click(app, origin, direction):
-    app._on_click(types.SimpleNamespace(ray_origin=tuple(origin), ray_direction=tuple(direction), client=None))
 
 
 def _wait_scene(session, old, limit_s: float = 300.0):

@@ -55,6 +55,13 @@ COUNT_MESH_UPDATES = """
 """
 
 
+def open_app(page, url: str, waits) -> None:
+    """Load the app at ``url`` in ``page`` and wait until it is connected and shows the tissue."""
+    page.goto(url, timeout=waits.work)
+    page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=waits.work)
+    page.wait_for_function(HAS_NODE, arg="/tissue", timeout=waits.work)
+
+
 def drag(page, start, end, steps: int = 10, hover_ms: float = 0) -> None:
     """A left-button drag from pixel ``start`` to ``end`` in ``steps`` moves 40 ms apart (``hover_ms``: the pointer
     rests on ``start`` that long before the button goes down)."""

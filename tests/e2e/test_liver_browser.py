@@ -31,6 +31,7 @@ from test_app_browser import (
     _wait_notifications_gone,
     _wait_view_settled,
     drag,
+    open_app,
     wait_error_above,
 )
 
@@ -166,9 +167,7 @@ def test_liver_pick_drag_goal_autonomy_takes_it_there(browser, liver_server, tmp
     url, waits = liver_server
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     try:
-        page.goto(url, timeout=waits.work)
-        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=waits.work)
-        page.wait_for_function(HAS_NODE, arg="/tissue", timeout=waits.work)
+        open_app(page, url, waits)
         page.wait_for_function(HAS_NODE, arg="/gripper/0", timeout=waits.work)
         sc = make_scene("liver")
         V, ext = sc.surface_vertices, float(np.ptp(sc.surface_vertices, axis=0).max())

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import Waits, start_server, stop_server
-from test_app_browser import HAS_NODE, PROJECT, VERTICES, _wait_view_settled
+from test_app_browser import HAS_NODE, PROJECT, VERTICES, _wait_view_settled, open_app
 
 pytestmark = pytest.mark.slow
 
@@ -39,9 +39,7 @@ def _press(page, name: str) -> None:
 
 def _open(context, url: str, waits: Waits):
     page = context.new_page()
-    page.goto(url, timeout=waits.work)
-    page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=waits.work)
-    page.wait_for_function(HAS_NODE, arg="/tissue", timeout=waits.work)
+    open_app(page, url, waits)
     return page
 
 

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 from conftest import ENV, REPO, Waits, start_server, stop_server
-from test_app_browser import HAS_NODE, PROJECT, VERTICES, _close_notifications, _wait_view_settled
+from test_app_browser import HAS_NODE, PROJECT, VERTICES, _close_notifications, _wait_view_settled, open_app
 
 pytestmark = pytest.mark.slow
 
@@ -63,9 +63,7 @@ def test_mark_fixed_grasp_save_and_run(browser, organ_server, tmp_path):
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.set_default_timeout(waits.work)  # a click waits for the page to be still: slow on a loaded machine
     try:
-        page.goto(url, timeout=waits.work)
-        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=waits.work)
-        page.wait_for_function(HAS_NODE, arg="/tissue", timeout=waits.work)
+        open_app(page, url, waits)
         _wait_view_settled(page, fixed_v, waits.page)
         _close_notifications(page)
 

@@ -15,7 +15,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import Waits, start_server, stop_server
-from test_app_browser import HAS_NODE, PROJECT, VERTICES, _errors, _wait_view_settled, drag_goal_arrow, wait_error_above
+from test_app_browser import (
+    HAS_NODE,
+    PROJECT,
+    VERTICES,
+    _errors,
+    _wait_view_settled,
+    drag_goal_arrow,
+    open_app,
+    wait_error_above,
+)
 
 pytestmark = pytest.mark.slow
 TARGET = 2217  # display vertex of the liver, 57 mm from the scene's grasp
@@ -48,9 +57,7 @@ def test_an_out_of_reach_goal_is_refused_the_offered_grasp_reaches_it(browser, l
     url, waits = liver_server
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     try:
-        page.goto(url, timeout=waits.work)
-        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=waits.work)
-        page.wait_for_function(HAS_NODE, arg="/tissue", timeout=waits.work)
+        open_app(page, url, waits)
         V = make_scene("liver").surface_vertices
         _wait_view_settled(page, TARGET, waits.page)
         ((x, y),) = page.evaluate(PROJECT, ["/tissue", page.evaluate(VERTICES, [TARGET])])
