@@ -507,7 +507,7 @@ class Session:
                 self._dirty = True
         with self._lock:
             targets = list(self._targets)
-        if self._reach.pending(targets) is None or self._reach.busy():
+        if self._reach.pending(targets) is None:
             return
         self._reach.compute(self.plant, self.scene, targets, self.settings)
         if not self._reach.background:
