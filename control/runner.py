@@ -196,7 +196,11 @@ def select_grasps(setup: ScenarioSetup) -> tuple[ScenarioSetup, dict, ReachVerdi
                "sets": len(ranked), "grippers": best.num_grippers, "best": [s.to_json() for s in ranked[:5]],
                "start": next((s.to_json() for s in ranked if s.preselected), {})}  # fmt: skip
     scene = setup.scene.with_grippers(best.points)
-    return dataclasses.replace(setup, scene=scene, auto_grippers=[]), summary, verdict
+    # the goals stay where they were set: a goal offset is from the target as the user saw it (settled on the start
+    # grasp), and the selection planned toward that point; the new grasp settles the tissue differently (a lift of
+    # 2.8 mm at a target near it, liver near-s0-t001), so an offset taken again there would be another goal
+    targets = [dataclasses.replace(t, goal=task.goals[i].copy(), goal_offset=None) for i, t in enumerate(setup.targets)]
+    return dataclasses.replace(setup, scene=scene, auto_grippers=[], targets=targets), summary, verdict
 
 
 def reach_verdict(setup: ScenarioSetup, plant: Plant, task: Task) -> ReachVerdict:

@@ -59,7 +59,7 @@ class TargetSpec:
     point: np.ndarray | None  # (3,) m, material point at rest
     vertex: int | None  # display-surface vertex index
     goal: np.ndarray | None  # (3,) m absolute
-    goal_offset: np.ndarray | None  # (3,) m relative to the point at rest
+    goal_offset: np.ndarray | None  # (3,) m relative to the target in the settled plant
 
 
 @dataclass

@@ -10,10 +10,13 @@ scene's own grasp. A suite draws ``count`` tasks from one of ``DISTRIBUTIONS``:
   ``SUPPORT_CLEARANCE`` (5 mm) above the support and inside the workspace (a user may push, pull sideways or lift).
 * ``near``: as ``up60``, the goal 5 to 15 mm away (``NEAR_DISTANCE``): what one grasp moves within the strain limit.
 
-Each task is a scenario table (``control.scenario`` reads it: ``scene``, ``description``, ``targets`` with the
-vertex and ``goal_offset_mm``); it names no grippers, so a run uses the scene's preselected grasp unless the
-caller adds ``[[grippers]] point = "auto"`` (``with_grasp``). The draw depends only on the scene's geometry and
-the seed (``numpy.random.default_rng(seed)``). Lengths in m inside, mm in the tables.
+The distance is from the target as a user sees it: in the tissue settled on the scene's own grasp. Each task is a
+scenario table (``control.scenario`` reads it: ``scene``, ``description``, ``targets`` with the vertex and the
+absolute ``goal`` in m, that point plus the offset): a goal stays where it was set whatever grasp then moves the
+tissue (a grasp elsewhere settles the tissue differently, and an offset taken again would be another goal). A task
+names no grippers, so a run uses the scene's preselected grasp unless the caller adds ``[[grippers]] point =
+"auto"`` (``with_grasp``). The draw depends only on the scene, its settled plant (on the CPU) and the seed
+(``numpy.random.default_rng(seed)``). Lengths in m inside, mm in the descriptions.
 """
 
 from __future__ import annotations
@@ -51,6 +54,18 @@ def upper_surface_vertices(scene: Scene, clearance: float = MIN_CLEARANCE) -> np
     return np.flatnonzero(up & far & inside)
 
 
+def settled_points(scene: Scene, vertices: np.ndarray) -> np.ndarray:
+    """(K, 3) m: display-surface vertices ``vertices`` (K,) where they lie in the scene's plant settled on its own
+    grasp (the plant's default settings, on the CPU)."""
+    from control.plant import Plant
+    from control.task import Task
+
+    plant = Plant(scene)
+    vertices = np.asarray(vertices, int).reshape(-1)
+    task = Task.from_vertices(scene, plant.model, vertices, np.zeros((len(vertices), 3)))
+    return plant.points(task.point_tet, task.point_weights)
+
+
 def _direction(rng: np.random.Generator, distribution: str) -> np.ndarray:
     """(3,) a unit vector: uniform on the cap within ``UP_CONE_DEG`` of +z (up60) or on the sphere (above)."""
     cos_min = -1.0 if distribution == "above" else np.cos(np.radians(UP_CONE_DEG))
@@ -76,8 +91,9 @@ def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60") ->
     lo, hi = (np.asarray(b, float) for b in sc.workspace)
     floor = sc.support_height + SUPPORT_CLEARANCE if np.isfinite(sc.support_height) else -np.inf
     tasks: list[dict] = []
-    for vertex in rng.permutation(candidates):
-        p = sc.surface_vertices[vertex]
+    order = rng.permutation(candidates)
+    seen = settled_points(sc, order)  # (K, 3) m: where the user sees each candidate
+    for vertex, p in zip(order, seen, strict=True):
         for _ in range(100):  # redraw a goal outside the workspace or under the support
             offset = _direction(rng, distribution) * rng.uniform(*(NEAR_DISTANCE if distribution == "near" else
                                                                    GOAL_DISTANCE))  # fmt: skip
@@ -91,8 +107,8 @@ def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60") ->
         tasks.append({
             "scene": scene,
             "description": f"user-like task {k} ({distribution}, seed {seed}): vertex {int(vertex)}, goal "
-                           f"{np.linalg.norm(offset) * 1e3:.1f} mm away",
-            "targets": [{"vertex": int(vertex), "goal_offset_mm": off_mm}],
+                           f"{np.linalg.norm(offset) * 1e3:.1f} mm away (offset {off_mm} mm from where it rests)",
+            "targets": [{"vertex": int(vertex), "goal": [round(float(x), 6) for x in goal]}],
         })  # fmt: skip
         if len(tasks) == count:
             break
@@ -115,7 +131,8 @@ def to_toml(task: dict) -> str:
         point = g["point"]
         lines += ["", "[[grippers]]", f'point = "{point}"' if isinstance(point, str) else f"point = {list(point)}"]
     for t in task["targets"]:
-        lines += ["", "[[targets]]", f"vertex = {t['vertex']}", f"goal_offset_mm = {t['goal_offset_mm']}"]
+        lines += ["", "[[targets]]", f"vertex = {t['vertex']}"]
+        lines += [f"goal = {t['goal']}"] if "goal" in t else [f"goal_offset_mm = {t['goal_offset_mm']}"]
     for section in ("safety", "run", "grasp", "controller"):
         if section in task:
             lines += ["", f"[{section}]"] + [f"{k} = {_toml_value(v)}" for k, v in task[section].items()]

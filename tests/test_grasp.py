@@ -141,6 +141,25 @@ def test_a_scenario_gripper_at_auto_is_selected_and_reaches_the_goal():
         parse_scenario({**data, "grippers": [{"point": "best"}]})
 
 
+def test_a_goal_offset_stays_where_the_user_set_it_when_the_grasp_is_selected():
+    """An offset is from the target as settled on the start grasp; the grasp selected settles the liver otherwise
+    (a target near it rests higher), and the run goes on toward the point the selection planned for."""
+    from control.runner import scenario_setup, scenario_targets, select_grasps
+
+    data = {"scene": "liver", "grippers": [{"point": "auto"}],
+            "targets": [{"vertex": 2267, "goal_offset_mm": [-0.6, 0.7, 5.8]}],
+            "grasp": {"candidates": 4, "local_candidates": 4, "refine": 1, "second_gripper": False}}  # fmt: skip
+    setup = scenario_setup(parse_scenario(data))
+    start = setup.settings.make_plant(setup.plant_scene)
+    tet, w, seen, _ = scenario_targets(setup, start)
+    chosen, _, _ = select_grasps(setup)
+    assert not np.allclose(chosen.scene.gripper_points, setup.scene.gripper_points)
+    plant = chosen.settings.make_plant(chosen.plant_scene)
+    np.testing.assert_allclose(scenario_targets(chosen, plant)[2], seen)
+    moved = plant.points(tet, w) - start.points(tet, w)  # the same material point, settled on the other grasp
+    assert np.linalg.norm(moved) > 1e-3  # so an offset taken again would have been another goal
+
+
 def test_the_hold_masks_of_a_copy_are_the_scenes(sideways):
     """The selector's per-copy tissue-strain mask and jaw regions (control.grasp_servo.HoldMasks, the fixed parts
     computed once) are those Scene.build gives the same grasp, on the patch and on the liver (tissue nodes,
