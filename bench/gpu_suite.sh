@@ -28,7 +28,8 @@
 #   reach      (on request) the reach check, a target's reachable region and the grasp choice on user-like
 #              tasks, timed (bench_reach)                                                           -> reach_and_choice
 #   user_study (on request) the user-like task study on CUDA, liver-fine: the preselected grasp, the project's
-#              choice, an oracle (tissue-mppi tasks --study; USER_STUDY_COUNT, USER_STUDY_PROCESSES)  -> user_study
+#              choice, an oracle (tissue-mppi tasks --study; USER_STUDY_SUITES, USER_STUDY_COUNT, USER_STUDY_PROCESSES,
+#              USER_STUDY_ORACLE, USER_STUDY_S)                                                       -> user_study
 #   user_study_cpu (on request) the same on the coarse liver with the CPU controller, processes of one thread
 #                                                                                                   -> user_study_cpu
 #
@@ -247,31 +248,36 @@ step_reach() {
   fi
 }
 
-# the user-like task study (tissue-mppi tasks --study): two suites of USER_STUDY_COUNT tasks in parallel, each with
-# USER_STUDY_PROCESSES worker processes, into $RESULTS/user_study/CARD-COMMIT/<device>-<suite>/ (runs.jsonl, report.md)
+# the user-like task study (tissue-mppi tasks --study): the suites of USER_STUDY_SUITES (DISTRIBUTION:SEED, default
+# "near:0 near:1") in parallel, USER_STUDY_COUNT tasks each, each with USER_STUDY_PROCESSES worker processes, into
+# $RESULTS/user_study/CARD-COMMIT/<device>-<distribution>-s<seed>/ (runs.jsonl, report.md); --resume continues a suite
 study_cmd() {  # study_cmd NAME FLAGS...: the command line of one suite
   echo "python3 -m app.cli tasks --study --quiet --resume --out-dir $RESULTS/user_study/$CARD-$COMMIT/$*"
 }
 
+study_suites() {  # study_suites DEVICE FLAGS...: every suite's command, in the background, then wait
+  local dev=$1; shift
+  local cmds="" suite
+  for suite in ${USER_STUDY_SUITES:-near:0 near:1}; do
+    cmds+="$(study_cmd "$dev-${suite%%:*}-s${suite##*:}" "$@" --distribution "${suite%%:*}" --seed "${suite##*:}") & "
+  done
+  echo "$cmds wait; cat $RESULTS/user_study/$CARD-$COMMIT/$dev-*/report.md"
+}
+
 step_user_study() {  # on CUDA, the fine liver
-  local n=${USER_STUDY_COUNT:-20} p=${USER_STUDY_PROCESSES:-8} fine=--fine
+  local n=${USER_STUDY_COUNT:-20} p=${USER_STUDY_PROCESSES:-6} fine=--fine
   [[ $DEVICE == cpu ]] && n=1 p=1 fine=--no-fine
-  local flags="--device $DEVICE $fine --count $n --processes $p"
-  run_step user_study "The user-like task study, $DEVICE $fine" "${USER_STUDY_S:-480}" bash -c "
-    $(study_cmd "$DEVICE-up60-s0" $flags --distribution up60 --seed 0) &
-    $(study_cmd "$DEVICE-above-s1" $flags --distribution above --seed 1) &
-    wait; cat $RESULTS/user_study/$CARD-$COMMIT/$DEVICE-*/report.md"
+  local flags="--device $DEVICE $fine --count $n --processes $p ${USER_STUDY_ORACLE:---oracle-singles 10 --oracle-pairs 4}"
+  run_step user_study "The user-like task study, $DEVICE $fine" "${USER_STUDY_S:-480}" \
+    bash -c "$(study_suites "$DEVICE" $flags)"
 }
 
 step_user_study_cpu() {  # the coarse liver with the CPU controller, processes of one CPU thread each
   local n=${USER_STUDY_COUNT:-20} p=${USER_STUDY_PROCESSES:-7}
   [[ $DEVICE == cpu ]] && n=1 p=1
-  local flags="--device cpu --count $n --processes $p --oracle-singles 10 --oracle-pairs 4"
+  local flags="--device cpu --count $n --processes $p ${USER_STUDY_ORACLE:---oracle-singles 10 --oracle-pairs 4}"
   run_step user_study_cpu "The user-like task study, the coarse liver on the CPU ($p processes of one thread per suite)" \
-    "${USER_STUDY_S:-480}" env TISSUE_MPPI_CPU_THREADS=1 bash -c "
-    $(study_cmd cpu-up60-s0 $flags --distribution up60 --seed 0) &
-    $(study_cmd cpu-above-s1 $flags --distribution above --seed 1) &
-    wait; cat $RESULTS/user_study/$CARD-$COMMIT/cpu-*/report.md"
+    "${USER_STUDY_S:-480}" env TISSUE_MPPI_CPU_THREADS=1 bash -c "$(study_suites cpu $flags)"
 }
 
 # ------------------------------------------------------------------ run them

@@ -75,7 +75,10 @@ class MPPIConfig:
                                               "ess_fraction x M (normalised by the cost spread)")
     ess_fraction: float = setting(0.15, "(0, 1]", section="controller", label="Effective sample size / M",
                                   help="target of the adaptive temperature")
-    noise_std: float = setting(0.0012, "[0, 0.05]", unit="m", display="mm", section="controller", label="Noise",
+    # 0.4 mm: at 1.2 mm (the CPU's default before) MPPI wandered around goals a user sets on the liver (near-s0-t000:
+    # 6 -> 3.2 -> 5 mm and stalled where the plan predicted 0.1 mm; at 0.4 mm reached in 5 iterations) and stalled
+    # at the strain limit on the triangulation and 4 of 40 patch runs (2-core CPU, a247c1e)
+    noise_std: float = setting(0.0004, "[0, 0.05]", unit="m", display="mm", section="controller", label="Noise",
                                step=0.05, help="sigma of the perturbation per axis and control step")
     noise_beta: float = setting(0.7, "[0, 1)", section="controller", label="Noise correlation",
                                 help="AR(1) time correlation of the noise (0: i.i.d. as in the paper)")
@@ -137,15 +140,13 @@ class MPPIConfig:
 
     @classmethod
     def gpu(cls, **kw) -> MPPIConfig:
-        """The paper's budget (M = 300, Np = 10) for a GPU, with the noise halved for the longer horizon
-        (AR(1) perturbations add up over the steps; 1.2 mm per step left the H100 runs wandering), an
-        effective sample size of 0.05 M = 15 samples (measured: bench/results/controller_sweep/h100-28d38dd.md)
-        and a predictor of 1 substep x 2 sweeps: on the fine liver 2 x 2 took 6.59 / 12.4 / 52.9 ms per iteration
+        """The paper's budget (M = 300, Np = 10) for a GPU, an effective sample size of 0.05 M = 15 samples
+        (measured: bench/results/controller_sweep/h100-28d38dd.md) and a predictor of 1 substep x 2 sweeps: on the fine liver 2 x 2 took 6.59 / 12.4 / 52.9 ms per iteration
         at M = 300 / 700 / 4096 on an H100 and 1 x 2 takes 4.14 / 7.63 / 31.2, with the same success on CUDA (patch
         200/200 and 40/40, liver-fine 20/20, triangulation-fine 5/5: bench/results/gpu_suite/h100-da929e8.md). The
         safety peaks in the fused step's epilogue: 3.94 against 4.00 ms (fine liver) and 1.58 against 1.60 (coarse) at
         M = 300 on an H200 (bench/results/gpu_suite/h200-f00101c.md)."""
-        return cls(**{"rollouts": 300, "horizon": 10, "substeps": 1, "noise_std": 0.0006, "ess_fraction": 0.05,
+        return cls(**{"rollouts": 300, "horizon": 10, "substeps": 1, "ess_fraction": 0.05,
                       "colour_cap_auto": True, "peaks_in_step": True, **kw})  # fmt: skip
 
     @classmethod
