@@ -67,7 +67,7 @@ def tasks_cmd(
     if not study:
         out.mkdir(parents=True, exist_ok=True)
         name = user_study.fine_name(scene) if fine else scene
-        for k, task in enumerate(user_tasks(name, count, seed, distribution)):
+        for k, task in enumerate(user_tasks(name, count, seed, distribution, device)):
             atomic_write(out / f"task_{k:03d}.toml", to_toml({**task, **user_study.task_safety(name)}))
             if not quiet:
                 print(f"{out / f'task_{k:03d}.toml'}: {task['description']}")

@@ -76,7 +76,7 @@ def study_runs(scene: str, count: int, seed: int, distribution: str = "up60",
     name = fine_name(scene) if fine else scene
     sc = make_scene(name)
     runs: list[SweepRun] = []
-    for k, task in enumerate(user_tasks(name, count, seed, distribution)):
+    for k, task in enumerate(user_tasks(name, count, seed, distribution, device)):
         task = {**task, **task_safety(name)}
         label = f"{distribution}-s{seed}-t{k:03d}"
         run = {"device": device, "max_iterations": MAX_ITERATIONS, "patience": PATIENCE}

@@ -16,7 +16,8 @@ absolute ``goal`` in m, that point plus the offset): a goal stays where it was s
 tissue (a grasp elsewhere settles the tissue differently, and an offset taken again would be another goal). A task
 names no grippers, so a run uses the scene's preselected grasp unless the caller adds ``[[grippers]] point =
 "auto"`` (``with_grasp``). The draw depends only on the scene, its settled plant (on the CPU) and the seed
-(``numpy.random.default_rng(seed)``). Lengths in m inside, mm in the descriptions.
+(``numpy.random.default_rng(seed)``; a goal on CUDA differs from the CPU's by the settled plants' rounding).
+Lengths in m inside, mm in the descriptions.
 """
 
 from __future__ import annotations
@@ -54,13 +55,13 @@ def upper_surface_vertices(scene: Scene, clearance: float = MIN_CLEARANCE) -> np
     return np.flatnonzero(up & far & inside)
 
 
-def settled_points(scene: Scene, vertices: np.ndarray) -> np.ndarray:
+def settled_points(scene: Scene, vertices: np.ndarray, device: str = "cpu") -> np.ndarray:
     """(K, 3) m: display-surface vertices ``vertices`` (K,) where they lie in the scene's plant settled on its own
-    grasp (the plant's default settings, on the CPU)."""
+    grasp (the plant's default settings, on ``device``)."""
     from control.plant import Plant
     from control.task import Task
 
-    plant = Plant(scene)
+    plant = Plant(scene, device=device)
     vertices = np.asarray(vertices, int).reshape(-1)
     task = Task.from_vertices(scene, plant.model, vertices, np.zeros((len(vertices), 3)))
     return plant.points(task.point_tet, task.point_weights)
@@ -75,9 +76,10 @@ def _direction(rng: np.random.Generator, distribution: str) -> np.ndarray:
     return np.array([s * np.cos(phi), s * np.sin(phi), c])
 
 
-def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60") -> list[dict]:
+def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60", device: str = "cpu") -> list[dict]:
     """``count`` user-like tasks on the shipped scene ``scene`` (a name ``make_scene`` takes), drawn with ``seed``
-    from ``distribution`` (module docstring). Each is a scenario table with one target; targets differ."""
+    from ``distribution`` (module docstring), the plant settled on ``device``. Each is a scenario table with one
+    target; targets differ."""
     if distribution not in DISTRIBUTIONS:
         raise ValueError(f"distribution {distribution!r} is not one of {', '.join(DISTRIBUTIONS)}")
     if count < 1:
@@ -92,7 +94,7 @@ def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60") ->
     floor = sc.support_height + SUPPORT_CLEARANCE if np.isfinite(sc.support_height) else -np.inf
     tasks: list[dict] = []
     order = rng.permutation(candidates)
-    seen = settled_points(sc, order)  # (K, 3) m: where the user sees each candidate
+    seen = settled_points(sc, order, device)  # (K, 3) m: where the user sees each candidate
     for vertex, p in zip(order, seen, strict=True):
         for _ in range(100):  # redraw a goal outside the workspace or under the support
             offset = _direction(rng, distribution) * rng.uniform(*(NEAR_DISTANCE if distribution == "near" else
