@@ -35,7 +35,7 @@ def main() -> None:
 
     configure_warp()
     scene = fine_name("liver") if a.fine else "liver"
-    tasks = user_tasks(scene, a.count + 1, a.seed, a.distribution)
+    tasks = user_tasks(scene, a.count + 1, a.seed, a.distribution, a.device)
     print("| task | check s | verdict | region s | choice s | sets | choice |\n|---|---|---|---|---|---|---|")
     rows = []
     for k, task in enumerate(tasks):

@@ -76,10 +76,10 @@ def _direction(rng: np.random.Generator, distribution: str) -> np.ndarray:
     return np.array([s * np.cos(phi), s * np.sin(phi), c])
 
 
-def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60", device: str = "cpu") -> list[dict]:
+def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60", device: str | None = None) -> list[dict]:
     """``count`` user-like tasks on the shipped scene ``scene`` (a name ``make_scene`` takes), drawn with ``seed``
-    from ``distribution`` (module docstring), the plant settled on ``device``. Each is a scenario table with one
-    target; targets differ."""
+    from ``distribution`` (module docstring), the plant settled on ``device`` (default: CUDA where there is a GPU,
+    else the CPU). Each is a scenario table with one target; targets differ."""
     if distribution not in DISTRIBUTIONS:
         raise ValueError(f"distribution {distribution!r} is not one of {', '.join(DISTRIBUTIONS)}")
     if count < 1:
@@ -94,6 +94,10 @@ def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60", de
     floor = sc.support_height + SUPPORT_CLEARANCE if np.isfinite(sc.support_height) else -np.inf
     tasks: list[dict] = []
     order = rng.permutation(candidates)
+    if device is None:
+        import warp as wp
+
+        device = "cuda" if wp.is_cuda_available() else "cpu"
     seen = settled_points(sc, order, device)  # (K, 3) m: where the user sees each candidate
     for vertex, p in zip(order, seen, strict=True):
         for _ in range(100):  # redraw a goal outside the workspace or under the support
