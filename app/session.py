@@ -102,6 +102,7 @@ class Session:
         self._last_snapshot = -np.inf  # perf_counter of the last snapshot built
         self._auto = Autonomy(controller_factory)
         self._reach = ReachAdvisor(grasp, enabled=check_reach, background=reach_in_background)
+        self._plan_travel: np.ndarray | None = None  # (G, 3) m: the last reach check's planned gripper travel
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
@@ -466,7 +467,7 @@ class Session:
             if not self._reach_ok(targets):
                 return None
         self._reach.forget()  # the tissue moves: the regions were for where it was
-        r = self._auto.advance(self.plant, targets, self.settings, fresh=fresh)
+        r = self._auto.advance(self.plant, targets, self.settings, fresh=fresh, travel=self._plan_travel)
         if r.stepped:
             self._step_diagnostics = r.step.diagnostics
             self.plant_steps += 1
@@ -487,6 +488,7 @@ class Session:
         """The reach check before autonomy (``ReachAdvisor.check``); a goal out of reach is refused, with the reason,
         and grasps are suggested for the targets and goals (loop thread)."""
         verdict = self._reach.check(self.plant, self.scene, targets, self.settings)
+        self._plan_travel = None if verdict is None else verdict.travel  # the controller starts along the plan
         if verdict is None or verdict.reachable:
             return True
         text = (f"Goal out of reach: {verdict.message().removeprefix('out of reach with this grasp: ')}. Autonomy "

@@ -96,13 +96,17 @@ class Autonomy:
             self.loop.restart()
         return self.loop
 
-    def advance(self, plant: Plant, targets: list[Target], settings: LoopSettings, *, fresh: bool) -> Advance:
+    def advance(self, plant: Plant, targets: list[Target], settings: LoopSettings, *, fresh: bool,
+                travel: np.ndarray | None = None) -> Advance:  # fmt: skip
         """One ``ClosedLoop.step`` toward the targets' goals (retargets on the fly; ``fresh``: a hand-over, the loop
-        restarts from the plant's state).
+        restarts from the plant's state, its controller seeded along the reach check's planned gripper ``travel``
+        (G, 3) m if given, as ``run`` does).
         A controller failure ends the run (the loop is dropped; the plant is not reset), not the server."""
         try:
             loop = self.loop_for(plant, targets, settings, fresh=fresh)
             loop.set_goals(np.stack([t.goal for t in targets]))
+            if fresh and travel is not None and hasattr(loop.controller, "seed_nominal"):
+                loop.controller.seed_nominal(travel)
             t0 = time.perf_counter()
             before = loop.iteration
             step = loop.last if loop.last.done else loop.step()

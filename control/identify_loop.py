@@ -62,6 +62,10 @@ class IdentifyingController:
     def task(self):
         return self.mppi.task
 
+    def seed_nominal(self, travel: np.ndarray) -> None:
+        """``MPPI.seed_nominal``."""
+        self.mppi.seed_nominal(travel)
+
     def observe(self) -> Observation:
         """What the robot measures of the plant now (tracked points, gripper force), with the noise."""
         n = self.noise or ObservationNoise(0.0, 0.0)

@@ -330,6 +330,22 @@ class MPPI:
         self._filter_scale.fill_(1.0)
         self.iteration = 0
 
+    def seed_nominal(self, travel: np.ndarray) -> None:
+        """Start the nominal sequence along a planned gripper travel ``travel`` (G, 3) m (the reach check's plan,
+        ``control.grasp_servo``): steps at the rate limit toward it, then holding still. Without it the first
+        iterations search for the direction with noise alone; with two grippers MPPI stalled 4-11 mm short of goals
+        the plan reached (liver-fine near-s0-t004 and s1-t006, one H100)."""
+        H, G = self._nominal.shape
+        left = np.asarray(travel, float).reshape(G, 3).copy()
+        u = np.zeros((H, G, 3))
+        for t in range(H):
+            n = float(np.linalg.norm(left, axis=1).max())
+            if n < 1e-9:
+                break
+            u[t] = left * min(1.0, self.config.rate_limit / n)
+            left -= u[t]
+        self._nominal.assign(u.astype(np.float32))
+
     def nominal(self) -> np.ndarray:
         """(H, G, 3) m: the current nominal displacement sequence (after the last shift)."""
         return self._nominal.numpy().astype(np.float64)

@@ -65,6 +65,7 @@ class ReachVerdict:
     peak_force: float
     seconds: float
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (G, 3) m the grasp checked
+    travel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (G, 3) m the plan's gripper travel
 
     def to_json(self) -> dict:
         return {"reachable": self.reachable, "limit": self.limit, "where": self.where,
@@ -104,7 +105,7 @@ def verdict_of(score: GraspScore, scene: Scene, task, seconds: float = 0.0) -> R
         where = "in the tissue a jaw holds"
     return ReachVerdict(reachable=not limit, limit=limit, where=where, final_error=score.final_error,
                         peak_strain=score.peak_strain, peak_jaw=score.peak_jaw, peak_force=score.peak_force,
-                        seconds=seconds, points=score.points)  # fmt: skip
+                        seconds=seconds, points=score.points, travel=score.displacement)  # fmt: skip
 
 
 def check_reach(selector: GraspSelector, points: np.ndarray | None = None) -> ReachVerdict:

@@ -121,6 +121,16 @@ def test_zero_noise_leaves_nominal_sequence(scene, plant):
     assert mppi.weights().sum() == pytest.approx(1.0, abs=1e-5)
 
 
+def test_a_seeded_nominal_steps_at_the_rate_limit_along_the_plan_then_holds(scene, plant):
+    mppi = _make(scene, plant, noise_std=0.0)  # H = 3, rate limit 2.5 mm
+    mppi.seed_nominal(np.array([[0.006, -0.0, 0.0]]))
+    np.testing.assert_allclose(mppi.nominal()[:, 0, 0], [0.0025, 0.0025, 0.001], atol=1e-7)
+    mppi.seed_nominal(np.array([[0.003, 0.004, 0.0]]))  # 5 mm: two steps along the travel's direction
+    np.testing.assert_allclose(mppi.nominal()[:, 0], [[0.0015, 0.002, 0], [0.0015, 0.002, 0], [0, 0, 0]], atol=1e-7)
+    cmd = mppi.command(plant.state)  # noise-free: the first command is the seeded step
+    np.testing.assert_allclose(cmd, plant.gripper_positions() + [[0.0015, 0.002, 0.0]], atol=1e-6)
+
+
 def test_plain_shift_fills_zero(scene, plant):
     mppi = _make(scene, plant, noise_std=0.0)
     mppi = MPPI(scene, mppi.task, mppi.config.plain())
