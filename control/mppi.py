@@ -122,6 +122,8 @@ class MPPIConfig:
     colour_cap_auto: bool = setting(False, help="choose the predictor's colour cap from the mesh and M "
                                     "(sim.solver_gpu.choose_colour_cap: the fewest waves x colours on the card) "
                                     "instead of max_colour_size; the GPU default")
+    plan_seed: bool = setting(True, help="a run starts its nominal sequence along the reach check's planned gripper "
+                              "travel (MPPI.seed_nominal; off: from zero controls, as the paper)")
     rest_at_plant: bool = setting(True, help="every iteration the predictor's rest shape is the plant's current "
                                   "state, with no gravity (the plant's state carries it): the rollouts see only "
                                   "what the controls change; off: the paper's predictor on its original rest shape")
@@ -156,10 +158,11 @@ class MPPIConfig:
 
     def plain(self) -> MPPIConfig:
         """The same budget with eqs. (11)-(14) exactly: i.i.d. noise, fixed lambda, no nominal sample,
-        zero-filled shift, no safety filter, the predictor on its original rest shape."""
+        zero-filled shift, no safety filter, the predictor on its original rest shape, no start along a plan."""
         return dataclasses.replace(
             self, adaptive_temperature=False, noise_beta=0.0, zero_sample=False, shift_fill="zero",
             strain_correction=0.0, integral_gain=0.0, drift_correction=False, safety_filter=False, rest_at_plant=False,
+            plan_seed=False,
         )  # fmt: skip
 
 

@@ -295,7 +295,8 @@ def run_scenario(
     reach = {} if verdict is None else verdict.to_json()
     if verdict is not None and settings.run.check_reach and not verdict.reachable:
         return _refused(setup, loop, task, settings, verdict, setup_s, grasp, reach, scenario.device)
-    if verdict is not None and settings.run.check_reach and hasattr(loop.controller, "seed_nominal"):
+    seed = verdict is not None and settings.run.check_reach and config.plan_seed
+    if seed and hasattr(loop.controller, "seed_nominal"):
         loop.controller.seed_nominal(verdict.travel)  # MPPI starts along the plan that the check accepted
     step = loop.last
     initial = step.errors.copy()
