@@ -122,8 +122,9 @@ class MPPIConfig:
     colour_cap_auto: bool = setting(False, help="choose the predictor's colour cap from the mesh and M "
                                     "(sim.solver_gpu.choose_colour_cap: the fewest waves x colours on the card) "
                                     "instead of max_colour_size; the GPU default")
-    plan_seed: bool = setting(True, help="a run starts its nominal sequence along the reach check's planned gripper "
-                              "travel (MPPI.seed_nominal; off: from zero controls, as the paper)")
+    plan_seed: bool = setting(True, section="controller", label="Start along the plan",
+                              help="a run starts its nominal sequence along the reach check's planned gripper travel "
+                                   "(MPPI.seed_nominal; off: from zero controls, as the paper)")
     rest_at_plant: bool = setting(True, help="every iteration the predictor's rest shape is the plant's current "
                                   "state, with no gravity (the plant's state carries it): the rollouts see only "
                                   "what the controls change; off: the paper's predictor on its original rest shape")
