@@ -29,3 +29,21 @@ def test_the_oracle_counts_every_task_another_strategy_solves_even_without_runs_
     assert totals["project"]["solved"] == 1 and totals["project"]["refused"] == 1
     assert totals["preselected"]["solved"] == 0
     assert totals["oracle_solved_project_not"] == 1 and totals["project_ran_and_failed"] == 1
+
+
+def test_a_project_made_again_keeps_the_earlier_successes_as_oracle_runs():
+    from bench.merge_user_study import merged_records
+
+    base = [
+        _record("a", "preselected", False), _record("a", "project", True, iterations=5),  # its oracle was skipped
+        _record("b", "preselected", False), _record("b", "project", False, refused="out of reach"),
+        _record("b", "oracle", False),
+    ]  # fmt: skip
+    again = [_record("a", "project", False, refused="out of reach"), _record("b", "project", True, iterations=7)]
+    summary = summarize(merged_records(base, again))
+    tasks, totals = summary["tasks"], summary["totals"]
+    assert tasks["a"]["project"]["refused"] and tasks["a"]["oracle"]["solved"]  # the earlier choice reached it
+    assert tasks["a"]["oracle"]["runs"] == 1 and tasks["a"]["oracle"]["select_s"] is None
+    assert tasks["b"]["project"]["solved"] and tasks["b"]["oracle"]["solved"] and tasks["b"]["oracle"]["runs"] == 1
+    assert totals["project"]["solved"] == 1 and totals["oracle"]["solved"] == 2
+    assert [r["group"] for r in base] == ["preselected", "project", "preselected", "project", "oracle"]  # untouched
