@@ -58,7 +58,7 @@ class MPPIConfig:
     (``control.settings.describe(MPPIConfig)``), checked on construction.
 
     CPU defaults (this class's defaults) are chosen for a responsive interactive run on a 2-core CPU;
-    ``MPPIConfig.gpu()`` gives the paper's M = 300, H = 10 (with 0.6 mm noise and ESS 0.05 M for that horizon).
+    ``MPPIConfig.gpu()`` gives the paper's M = 300, H = 10 (with ESS 0.05 M for that horizon).
     """
 
     # fmt: off
