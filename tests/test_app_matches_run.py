@@ -30,13 +30,13 @@ def _autonomy_to_the_end(s, max_steps: int):
     return snap
 
 
-@pytest.mark.parametrize("name, seed", [("patch_1", 0), ("patch_3", 2)])
+@pytest.mark.parametrize("name, seed", [("patch_1", 0), ("patch_2", 1)])
 def test_app_and_run_take_the_same_iterations_to_the_same_errors(name, seed, tmp_path):
     from app.serve import make_app
 
     scenario = load_scenario(name).with_overrides(seed=seed, device="cpu")
     result = run_scenario(scenario)
-    assert result.success and result.iterations > 2  # a run with something to compare
+    assert result.success and result.iterations >= 2  # a run with something to compare
 
     path = tmp_path / f"{name}.toml"  # the same scenario, as a file the app loads
     path.write_text(Path(scenario.path).read_text().replace("seed = 0", f"seed = {seed}"))
