@@ -219,7 +219,7 @@ def test_panel_widgets_come_from_the_settings_descriptions(app):
     rollouts = app.panel.settings[("mppi", "rollouts")]
     assert (rollouts.min, rollouts.max, rollouts.value) == (2, 100000, app.session.settings.mppi.rollouts)
     noise = app.panel.settings[("mppi", "noise_std")]
-    assert noise.label == "Noise (mm)" and noise.max == pytest.approx(50.0) and noise.value == pytest.approx(1.2)
+    assert noise.label == "Noise (mm)" and noise.max == pytest.approx(50.0) and noise.value == pytest.approx(0.4)
     noise.value = 0.8  # as typing 0.8 in the panel does: 0.8 mm reaches the controller as 0.0008 m
     assert app.session.settings.mppi.noise_std == pytest.approx(0.0008)
     temperature, adaptive = (

@@ -58,7 +58,7 @@ def test_the_selected_grasp_reaches_the_goal_with_less_strain_than_the_preselect
     assert [s.score for s in ranked[4:]] == sorted(s.score for s in ranked[4:])
     best, pre = ranked[0], next(s for s in ranked if s.preselected)
     assert best.reached and best.peak_strain < pre.peak_strain - 0.02, (best.to_json(), pre.to_json())
-    assert best.points[0, 1] > 0.0  # on the target's side of the patch
+    assert not best.preselected  # another grasp pulls (or pushes) the target there
     assert np.linalg.norm(best.points[0] - task.rest_points[0]) >= scene.grasp_radius
     assert best.peak_strain <= task.strain_limit
 

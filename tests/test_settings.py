@@ -21,7 +21,7 @@ def test_schema_is_the_config_fields_with_a_section():
         "plant": {"youngs_modulus", "poisson_ratio", "substeps", "iterations"},
         "predictor": {"stiffness_scale", "substeps", "iterations"},
         "controller": {"variant", "rollouts", "horizon", "dt", "temperature", "ess_fraction", "noise_std_mm",
-                       "noise_beta", "rate_limit_mm", "adaptive_temperature", "zero_sample"},
+                       "noise_beta", "rate_limit_mm", "adaptive_temperature", "zero_sample", "plan_seed"},
         "cost": {"tracking", "terminal", "control_rate", "smoothness", "strain", "force"},
         "safety": {"strain_limit", "jaw_strain_limit", "force_limit_n"},
         "run": {"tolerance_mm", "max_iterations", "seed", "device", "check_reach", "patience"},
