@@ -15,7 +15,7 @@ material of ``ServoContext``. The plan (``run_servo``):
 3. settle: ``settle_steps`` steps holding still.
 
 Each copy's outcome (``ServoResult``) is taken where a closed loop would end, at the first step with every target
-within the tolerance, or else ``settle_steps`` after it last moved: its final target errors, the
+within ``REACH_MARGIN`` of the tolerance, or else ``settle_steps`` after it last moved: its final target errors, the
 peaks of tissue strain, jaw strain and gripper force over the plan (strain as the safety limits measure it:
 ``Scene.jaw_tets``, ``Scene.strain_monitored_tets``), why it stopped and, where a strain limit stopped it, the tet
 of its peak. Lengths in m, forces in N.
@@ -35,6 +35,7 @@ from sim.scenes import Scene
 from sim.types import Model, State
 
 STOPS = ("reached", "strain", "jaw", "force", "stalled", "workspace", "steps")
+REACH_MARGIN = 0.8  # a plan's outcome is taken once every target is within this fraction of the tolerance
 
 
 class ServoConfig(Protocol):
@@ -265,10 +266,12 @@ def run_servo(ctx: ServoContext, cfg: ServoConfig, sets: np.ndarray, goals: np.n
     add("servo_s", time.perf_counter() - t_servo)
     add("servo_steps", k)
     end = np.minimum(last_move + cfg.settle_steps, k - 1)  # (C,) the step whose state counts for each copy
-    # a closed loop ends at its first measurement with every target within the tolerance: a copy that got there
-    # counts from that step, with the peaks up to it (going on toward half the tolerance strains the tissue more:
-    # liver near-s0-t016, a plan at 0.199 of strain where the closed loop ended at 0.181)
-    inside = np.linalg.norm(goals[None] - np.array(y_hist), axis=3).max(axis=2) < ctx.tolerance  # (k, C)
+    # a closed loop ends at its first measurement with every target within the tolerance: a copy that got within
+    # REACH_MARGIN of it counts from that step, with the peaks up to it (going on toward half the tolerance strains
+    # the tissue more: liver near-s0-t016, a plan at 0.199 of strain where the closed loop ended at 0.181); the
+    # margin is for the model-plant mismatch the closed loop corrects (plans that just crossed the tolerance, at
+    # 2.2-2.3 mm, stalled 3-7 mm short in the plant: liver-fine near-s0-t004 and s1-t006, one H100)
+    inside = np.linalg.norm(goals[None] - np.array(y_hist), axis=3).max(axis=2) < REACH_MARGIN * ctx.tolerance
     first = np.where(inside.any(axis=0), inside.argmax(axis=0), k)
     stop[first < end] = "reached"
     end = np.minimum(end, first)
