@@ -146,9 +146,8 @@ class MPPIConfig:
         """The paper's budget (M = 300, Np = 10) for a GPU, an effective sample size of 0.05 M = 15 samples
         (measured: bench/results/controller_sweep/h100-28d38dd.md) and a predictor of 1 substep x 2 sweeps: on the
         fine liver 2 x 2 took 6.59 / 12.4 / 52.9 ms per iteration at M = 300 / 700 / 4096 on an H100 and 1 x 2 takes
-        4.14 / 7.63 / 31.2, with the same success on CUDA (patch
-        200/200 and 40/40, liver-fine 20/20, triangulation-fine 5/5: bench/results/gpu_suite/h100-da929e8.md). The
-        safety peaks in the fused step's epilogue: 3.94 against 4.00 ms (fine liver) and 1.58 against 1.60 (coarse) at
+        4.14 / 7.63 / 31.2, with the same success on CUDA (patch 200/200 and 40/40, liver-fine 20/20,
+        triangulation-fine 5/5: bench/results/gpu_suite/h100-da929e8.md). The safety peaks in the fused step's epilogue: 3.94 against 4.00 ms (fine liver) and 1.58 against 1.60 (coarse) at
         M = 300 on an H200 (bench/results/gpu_suite/h200-f00101c.md)."""
         return cls(**{"rollouts": 300, "horizon": 10, "substeps": 1, "ess_fraction": 0.05,
                       "colour_cap_auto": True, "peaks_in_step": True, **kw})  # fmt: skip
@@ -337,8 +336,8 @@ class MPPI:
     def seed_nominal(self, travel: np.ndarray) -> None:
         """Start the nominal sequence along a planned gripper travel ``travel`` (G, 3) m (the reach check's plan,
         ``control.grasp_servo``): steps at the rate limit toward it, then holding still. Without it the first
-        iterations search for the direction with noise alone; with two grippers MPPI stalled 4-11 mm short of goals
-        the plan reached (liver-fine near-s0-t004 and s1-t006, one H100)."""
+        iterations search for the direction with noise alone (on 25 user-like liver-fine goals the median
+        iterations fell from 8 and 5 to 4 and 3 with it, one H100)."""
         H, G = self._nominal.shape
         left = np.asarray(travel, float).reshape(G, 3).copy()
         u = np.zeros((H, G, 3))
