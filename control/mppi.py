@@ -147,8 +147,9 @@ class MPPIConfig:
         (measured: bench/results/controller_sweep/h100-28d38dd.md) and a predictor of 1 substep x 2 sweeps: on the
         fine liver 2 x 2 took 6.59 / 12.4 / 52.9 ms per iteration at M = 300 / 700 / 4096 on an H100 and 1 x 2 takes
         4.14 / 7.63 / 31.2, with the same success on CUDA (patch 200/200 and 40/40, liver-fine 20/20,
-        triangulation-fine 5/5: bench/results/gpu_suite/h100-da929e8.md). The safety peaks in the fused step's epilogue: 3.94 against 4.00 ms (fine liver) and 1.58 against 1.60 (coarse) at
-        M = 300 on an H200 (bench/results/gpu_suite/h200-f00101c.md)."""
+        triangulation-fine 5/5: bench/results/gpu_suite/h100-da929e8.md). The safety peaks in the fused step's
+        epilogue: 3.94 against 4.00 ms (fine liver) and 1.58 against 1.60 (coarse) at M = 300 on an H200
+        (bench/results/gpu_suite/h200-f00101c.md)."""
         return cls(**{"rollouts": 300, "horizon": 10, "substeps": 1, "ess_fraction": 0.05,
                       "colour_cap_auto": True, "peaks_in_step": True, **kw})  # fmt: skip
 
