@@ -164,7 +164,7 @@ def _drag_goal_to(page, to: np.ndarray, ext: float, grip0: np.ndarray, waits: Wa
     where = f"the goal is at {np.round(goal * 1e3, 1).tolist()} mm after {max_drags} drags, not " \
             f"{np.round(to * 1e3, 1).tolist()} mm (screenshot {shot})"  # fmt: skip
     # the lift by the z arrow is the drag under test; the xy plane's square, drawn beside the gripper's gizmo, is
-    # sometimes taken by the x arrow or the gripper (one run in three on the 2-core CPU): its rest is typed
+    # often taken by the x arrow or the gripper (in 3 of 6 runs on the 2-core CPU): its rest is typed
     assert abs(goal[2] - to[2]) < 1e-3, where
     print(f"{where}: x and y typed into Goal, absolute (mm)")
     boxes = page.locator(INPUT_AFTER.format("Goal, absolute (mm)"))
