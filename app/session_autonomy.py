@@ -105,8 +105,8 @@ class Autonomy:
         try:
             loop = self.loop_for(plant, targets, settings, fresh=fresh)
             loop.set_goals(np.stack([t.goal for t in targets]))
-            if fresh and travel is not None and loop.config.plan_seed and hasattr(loop.controller, "seed_nominal"):
-                loop.controller.seed_nominal(travel)
+            if fresh and travel is not None:
+                loop.start_along(travel)
             t0 = time.perf_counter()
             before = loop.iteration
             step = loop.last if loop.last.done else loop.step()

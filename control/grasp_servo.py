@@ -271,12 +271,13 @@ def run_servo(ctx: ServoContext, cfg: ServoConfig, sets: np.ndarray, goals: np.n
     # the tissue more: liver near-s0-t016, a plan at 0.199 of strain where the closed loop ended at 0.181); the
     # margin is for the model-plant mismatch the closed loop corrects (plans that just crossed the tolerance, at
     # 2.2-2.3 mm, stalled 3-7 mm short in the plant: liver-fine near-s0-t004 and s1-t006, one H100)
-    inside = np.linalg.norm(goals[None] - np.array(y_hist), axis=3).max(axis=2) < REACH_MARGIN * ctx.tolerance
+    ys = np.array(y_hist)  # (k, C, P, 3)
+    inside = np.linalg.norm(goals[None] - ys, axis=3).max(axis=2) < REACH_MARGIN * ctx.tolerance  # (k, C)
     first = np.where(inside.any(axis=0), inside.argmax(axis=0), k)
     stop[first < end] = "reached"
     end = np.minimum(end, first)
     c_idx = np.arange(C)
-    y = np.array(y_hist)[end, c_idx]
+    y = ys[end, c_idx]
     upto = (np.arange(k)[:, None] <= end[None, :])[..., None]  # (k, C, 1)
     peaks = np.where(upto, np.array(peak_hist), -np.inf).max(axis=0)  # (C, 3)
     return ServoResult(

@@ -272,6 +272,12 @@ class ClosedLoop:
             self._history.clear()  # progress is judged toward the new goals
             self.last = self.measure()
 
+    def start_along(self, travel: np.ndarray) -> None:
+        """Seed the controller's nominal sequence along a planned gripper travel (G, 3) m (the reach check's plan;
+        ``MPPI.seed_nominal``), unless ``plan_seed`` is off or the controller has no nominal sequence to seed."""
+        if self.config.plan_seed and hasattr(self.controller, "seed_nominal"):
+            self.controller.seed_nominal(travel)
+
     def restart(self) -> None:
         """Hand over again from the plant's current state: the controller forgets what it learnt and the
         iteration count starts from 0."""

@@ -295,9 +295,8 @@ def run_scenario(
     reach = {} if verdict is None else verdict.to_json()
     if verdict is not None and settings.run.check_reach and not verdict.reachable:
         return _refused(setup, loop, task, settings, verdict, setup_s, grasp, reach, scenario.device)
-    seed = verdict is not None and settings.run.check_reach and config.plan_seed
-    if seed and hasattr(loop.controller, "seed_nominal"):
-        loop.controller.seed_nominal(verdict.travel)  # MPPI starts along the plan that the check accepted
+    if verdict is not None and settings.run.check_reach:
+        loop.start_along(verdict.travel)  # MPPI starts along the plan that the check accepted
     step = loop.last
     initial = step.errors.copy()
     errors, strains, grips, iter_s = [step.errors], [step.diagnostics.peak_strain], [plant.gripper_positions()], []

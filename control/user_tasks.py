@@ -15,7 +15,7 @@ scenario table (``control.scenario`` reads it: ``scene``, ``description``, ``tar
 absolute ``goal`` in m, that point plus the offset): a goal stays where it was set whatever grasp then moves the
 tissue (a grasp elsewhere settles the tissue differently, and an offset taken again would be another goal). A task
 names no grippers, so a run uses the scene's preselected grasp unless the caller adds ``[[grippers]] point =
-"auto"`` (``with_grasp``). The draw depends only on the scene, its settled plant (on the CPU) and the seed
+"auto"`` (``with_grasp``). The draw depends only on the scene, its settled plant and the seed
 (``numpy.random.default_rng(seed)``; a goal on CUDA differs from the CPU's by the settled plants' rounding).
 Lengths in m inside, mm in the descriptions.
 """
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sim import default_device
 from sim.scenes import Scene, make_scene
 
 DISTRIBUTIONS = ("up60", "above", "near")
@@ -94,11 +95,7 @@ def user_tasks(scene: str, count: int, seed: int, distribution: str = "up60", de
     floor = sc.support_height + SUPPORT_CLEARANCE if np.isfinite(sc.support_height) else -np.inf
     tasks: list[dict] = []
     order = rng.permutation(candidates)
-    if device is None:
-        import warp as wp
-
-        device = "cuda" if wp.is_cuda_available() else "cpu"
-    seen = settled_points(sc, order, device)  # (K, 3) m: where the user sees each candidate
+    seen = settled_points(sc, order, device or default_device())  # (K, 3) m: where the user sees each candidate
     for vertex, p in zip(order, seen, strict=True):
         for _ in range(100):  # redraw a goal outside the workspace or under the support
             offset = _direction(rng, distribution) * rng.uniform(*(NEAR_DISTANCE if distribution == "near" else
