@@ -43,11 +43,15 @@ from sim.types import State, make_state
 
 wp.set_module_options({"enable_backward": False})
 
-# a plan that needs more than this fraction of a limit counts as stopped by it (``GraspScore.accepted``; the reach
-# check's rule, ``control.reach_check``): the controller keeps a margin and is held near a limit
-# (``control.loop.STALL_NEAR``); on the shipped triangulation a plan at 0.92 of the strain limit was accepted at 0.95
-# and MPPI then stalled at the limit with one target 8 mm short
-ACCEPT_FRACTION = 0.9
+# a plan that needs more than ACCEPT_FRACTION of a limit counts as stopped by it (``GraspScore.accepted``; the reach
+# check's rule, ``control.reach_check``): on the user-like near suites the closed loop's peak tissue strain came within
+# +0.006 (2-core CPU, coarse liver) and +0.013 (H100, liver-fine) of the accepted plan's. A plan within PREFER_FRACTION
+# of every limit (``GraspScore.preferred``) leaves the controller its margin (its penalties start at
+# ``Task.strain_margin`` of a limit, its safety filter slows the grippers before one) and is chosen before any
+# accepted plan closer to a limit: one gripper at 0.94-0.96 of the strain limit stalled 2.8-3.6 mm short on the H100
+# where a second gripper's plan at 0.66-0.84 reached; without a preferred single grasp the second gripper is tried
+ACCEPT_FRACTION = 0.97
+PREFER_FRACTION = 0.9
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,10 @@ class GraspConfig:
     pair_radius: float = setting(0.06, "(0, 1]", unit="m", display="mm", section="grasp",
                                  help="a second gripper lies at most this far from the first")
     pairs: int = setting(8, "[1, 4096]", section="grasp", help="pairs scored for a second gripper at most")
+    screen_pairs: bool = setting(True, section="grasp",
+                                 help="a second gripper's pairs are scored with the cheap solver first and the best "
+                                      "refined (off: every pair at the refined solver settings, one batch less: on "
+                                      "a GPU a batch takes about as long whatever its size)")
     keep_margin: float = setting(0.5, "[0, 1]", section="grasp",
                                  help="when no grasp set is predicted to reach the goal, the preselected grasp (if "
                                       "predicted within the limits) stays first unless another's predicted final "
@@ -126,8 +134,8 @@ class GraspConfig:
     @classmethod
     def gpu(cls, **kw) -> GraspConfig:
         """A GPU's budget: 64 + 48 candidates (split among the grippers), the best 6 refined, 16 pairs for a second
-        gripper (the copies at the plant's 10 substeps cost 2.5 x the 4 x 4 steps they took before)."""
-        return cls(**{"candidates": 64, "local_candidates": 48, "refine": 6, "pairs": 16, **kw})
+        gripper, all refined (the copies at the plant's 10 substeps cost 2.5 x the 4 x 4 steps they took before)."""
+        return cls(**{"candidates": 64, "local_candidates": 48, "refine": 6, "pairs": 16, "screen_pairs": False, **kw})
 
     @classmethod
     def for_device(cls, device: str, **kw) -> GraspConfig:
@@ -157,6 +165,7 @@ class GraspScore:
     stop: str = ""
     site_tet: int = -1
     accepted: bool = False  # reached with every peak within ``ACCEPT_FRACTION`` of its limit (the reach check's rule)
+    preferred: bool = False  # accepted with every peak within ``PREFER_FRACTION`` of its limit (chosen first)
 
     @property
     def num_grippers(self) -> int:
@@ -256,8 +265,9 @@ class GraspSelector:
         s_lim, j_lim, f_lim = task.strain_limit, task.jaw_strain_limit, task.force_limit
         safe = r.within_limits(s_lim, j_lim, f_lim)
         reached = (e < task.tolerance) & safe
-        margin = r.within_limits(*(ACCEPT_FRACTION * np.array([s_lim, j_lim, f_lim])))
-        accepted = reached & margin
+        lims = np.array([s_lim, j_lim, f_lim])
+        accepted = reached & r.within_limits(*(ACCEPT_FRACTION * lims))
+        preferred = accepted & r.within_limits(*(PREFER_FRACTION * lims))
         f_ref = f_lim if np.isfinite(f_lim) else max(float(r.peak_force.max()), 1e-6)
         strain = np.maximum(r.peak_strain / s_lim, r.peak_jaw / j_lim)
         score = np.maximum(e / task.tolerance, 1.0) + cfg.strain_weight * strain
@@ -267,7 +277,7 @@ class GraspSelector:
                            peak_force=float(r.peak_force[c]), reached=bool(reached[c]), score=float(score[c]),
                            displacement=r.displacement[c], preselected=self._is_preselected(sets[c]),
                            peak_jaw=float(r.peak_jaw[c]), stop=r.stop[c], site_tet=int(r.site_tet[c]),
-                           accepted=bool(accepted[c]))
+                           accepted=bool(accepted[c]), preferred=bool(preferred[c]))
                 for c in range(len(sets))]  # fmt: skip
 
     def _is_preselected(self, points: np.ndarray) -> bool:
@@ -312,16 +322,22 @@ class GraspSelector:
                 scores += self.score(np.array(pairs))
         ranked = self._refine(sorted(scores, key=lambda s: s.score))
         coarse_s = time.perf_counter() - t0
-        if cfg.second_gripper and G == 1 and not any(s.accepted for s in ranked):
+        if cfg.second_gripper and G == 1 and not any(s.preferred for s in ranked):
             pairs = self._pair_sets(ranked, cand)
             if len(pairs):
-                two = self._refine(sorted(self.score(pairs), key=lambda s: s.score), keep_preselected=False)
+                if cfg.screen_pairs:
+                    two = self._refine(sorted(self.score(pairs), key=lambda s: s.score), keep_preselected=False)
+                else:
+                    two = self._refined(pairs)
                 ranked = sorted([s for s in ranked + two if s.refined], key=lambda s: s.score) + [
                     s for s in ranked + two if not s.refined
                 ]
         ranked = self._keep_preselected(ranked)
-        # the refined sets the reach check accepts first (best score first), then the rest as ranked
-        ok = [s for s in ranked if s.refined and s.accepted]
+        # the refined sets the reach check accepts first, those with the margin before the others (best score first
+        # in each), then the rest as ranked
+        ok = [s for s in ranked if s.refined and s.preferred] + [
+            s for s in ranked if s.refined and s.accepted and not s.preferred
+        ]
         ranked = ok + [s for s in ranked if all(s is not a for a in ok)]
         self.last_timing = {**self.last_timing, "select_s": time.perf_counter() - t0, "coarse_s": coarse_s,
                             "sets": len(ranked), **self._phases}  # fmt: skip
@@ -336,10 +352,15 @@ class GraspSelector:
         top = ranked[: cfg.refine]
         if keep_preselected:
             top += [s for s in ranked if s.preselected and all(s is not t for t in top)]
-        fine = self.score(np.array([s.points for s in top]), (cfg.refine_substeps, cfg.refine_iterations))
+        return self._refined(np.array([s.points for s in top])) + [s for s in ranked if all(s is not t for t in top)]
+
+    def _refined(self, sets: np.ndarray) -> list[GraspScore]:
+        """``sets`` scored with the plant's solver settings, best first."""
+        cfg = self.config
+        fine = self.score(sets, (cfg.refine_substeps, cfg.refine_iterations))
         for f in fine:
             f.refined = True
-        return sorted(fine, key=lambda s: s.score) + [s for s in ranked if all(s is not t for t in top)]
+        return sorted(fine, key=lambda s: s.score)
 
     def _pair_sets(self, ranked: list[GraspScore], candidates: np.ndarray) -> np.ndarray:
         """(S, 2, 3) m: two-gripper sets, each of the ``pair_top`` best single grasps with the candidates between two

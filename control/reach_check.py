@@ -5,8 +5,9 @@ The check servos one copy of the tissue from the plant's current state straight 
 (``control.grasp_servo``: the grasp selector's short plan) with the controller's knowledge, not the plant's: the
 predictor's material on the plant's physics (rest shape, gravity) at the plant's solver settings. A goal is
 reachable when the plan brings every target within the tolerance with the tissue strain, the jaw strain and the
-gripper force each at most ``ACCEPT_FRACTION`` of its limit (the controller keeps a margin from a limit:
-its penalties start at ``Task.strain_margin`` of it, and its safety filter slows the grippers before it).
+gripper force each at most ``ACCEPT_FRACTION`` of its limit (``control.grasp``: what the closed loop's peaks
+exceeded the plan's by; the grasp choice prefers a plan within ``PREFER_FRACTION``, which leaves the controller its
+margin).
 
 ``ReachRegion`` answers the same question for many goals of one target at once (the app colours a goal marker while
 it is dragged): one batch of copies drives the target as far as it goes along ``directions`` and keeps, per direction,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import warp as wp
@@ -89,6 +91,38 @@ def test_with_no_set_predicted_to_reach_the_preselected_grasp_stays_first_unless
     assert sel._keep_preselected([reached, pre])[0] is reached
     unsafe = score(9.31, pre=True, strain=1.1 * task.strain_limit)  # predicted over a limit: no reason to keep it
     assert sel._keep_preselected([score(6.62), unsafe])[0] is not unsafe
+
+
+def test_a_plan_with_the_margin_goes_first_and_without_one_a_second_gripper_is_tried(sideways, monkeypatch):
+    """The tiers of ``select``: a set within PREFER_FRACTION of every limit ranks before one only within
+    ACCEPT_FRACTION (whatever their scores), and with one gripper and no preferred set, pairs are scored too."""
+    from control.grasp import ACCEPT_FRACTION, PREFER_FRACTION
+
+    scene, task, sel, _ = sideways
+    lim = task.strain_limit
+    close = 0.5 * (PREFER_FRACTION + ACCEPT_FRACTION) * lim  # accepted, not preferred
+
+    def fake_scores(single_strain: float):
+        def score(sets, solver=None, goals=None):
+            out = []
+            for i, pts in enumerate(np.asarray(sets, float)):
+                strain = single_strain if len(pts) == 1 else 0.6 * lim
+                out.append(GraspScore(points=pts, final_error=np.array([1e-3]), peak_strain=strain, peak_force=1.0,
+                                      reached=True, score=1.0 + 0.01 * i + (0.5 if len(pts) == 2 else 0.0),
+                                      displacement=np.zeros_like(pts), accepted=strain <= ACCEPT_FRACTION * lim,
+                                      preferred=strain <= PREFER_FRACTION * lim))  # fmt: skip
+            return out
+
+        return score
+
+    monkeypatch.setattr(sel, "config", dataclasses.replace(sel.config, second_gripper=True))
+    monkeypatch.setattr(sel, "score", fake_scores(close))
+    ranked = sel.select()
+    assert ranked[0].num_grippers == 2 and ranked[0].preferred  # the pair's worse score, but its margin
+    after = ranked[[i for i, s in enumerate(ranked) if not s.preferred][0]]
+    assert after.num_grippers == 1 and after.accepted and after.refined  # then the single the check accepts
+    monkeypatch.setattr(sel, "score", fake_scores(0.5 * lim))  # a single with the margin: no second gripper
+    assert all(s.num_grippers == 1 for s in sel.select())
 
 
 TWO_GRIPPERS = {

@@ -33,7 +33,7 @@ def test_schema_is_the_config_fields_with_a_section():
                   "stop_fraction", "hold_speed", "patience", "strain_weight", "force_weight", "pair_top",
                   "rate_limit_mm", "substeps",
                   "iterations", "youngs_modulus", "max_copies", "gravity", "refine", "refine_substeps",
-                  "refine_iterations", "keep_margin", "second_gripper", "pair_radius_mm", "pairs"},
+                  "refine_iterations", "keep_margin", "second_gripper", "pair_radius_mm", "pairs", "screen_pairs"},
     }  # fmt: skip
     # every key is a described field of one config class, and its default passes its own check
     for table in SCHEMA.values():
