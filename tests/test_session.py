@@ -553,8 +553,10 @@ def test_session_logic_on_the_device_with_the_real_controller(device):
         s.set_realtime(True)
         it0 = s.snapshot.iteration
         t0 = _wait_iteration(s, it0 + 1)
-        t1 = _wait_iteration(s, it0 + 6)
-        assert t1 - t0 >= 5 * s.plant.dt - 0.05 and s.snapshot.realtime_factor <= 1.1
+        t1 = _wait_iteration(s, it0 + 13)
+        # the shown factor is a moving average (0.3 of each new period): 12 real-time periods after fast ones of a
+        # few ms (CUDA) leave it within 2 % (after 5 it read 1.17 on an H100)
+        assert t1 - t0 >= 12 * s.plant.dt - 0.05 and s.snapshot.realtime_factor <= 1.1
     finally:
         s.close()
     assert np.all(np.isfinite(s.snapshot.surface)) and s.snapshot.peak_strain < s.settings.get("task", "strain_limit")
