@@ -22,15 +22,18 @@ from sim.types import Control, Model, State, make_state
 class CopyChunk:
     """Copies ``c0..c1`` of a batch (of G grippers each): the replica model ``rep`` of the copies' physics and
     ``rep_m`` of the material that measures strain and force (the same object when they agree), their solvers, the
-    one-world state ``st1`` and its gripper targets ``ctrl1``, and ``step`` (one control step of ``dt`` in place,
-    replayed from a CUDA graph on CUDA)."""
+    state ``st1`` and its gripper targets ``ctrl1``, and ``step`` (one control step of ``dt`` in place, replayed from a
+    CUDA graph on CUDA). ``st1`` is one world, or with ``worlds`` > 1 the probe's worlds too, each a copy of world 0
+    but while probing: the probe then replays the servo's graph instead of one step of about 5800 launches from Python
+    at the plant's 10 x 10 (0.2 s on an H100), at the price of stepping every world throughout. World 0 is the
+    servo's."""
 
     def __init__(self, sim_model: Model, measure_model: Model, grasps: Sequence[CopyGrasp], monitored: np.ndarray,
                  bounds: tuple[int, int], grip0: np.ndarray, substeps: int, iterations: int, device: str,
-                 dt: float = 0.1) -> None:  # fmt: skip
+                 dt: float = 0.1, worlds: int = 1) -> None:  # fmt: skip
         self.c0, self.c1 = bounds
         C, self.G = self.c1 - self.c0, grip0.shape[1]
-        self.device = device
+        self.device, self.W = device, int(worlds)
         part = slice(self.c0, self.c1)
         self.rep = Replicas(sim_model, C, grasps=grasps[part], strain_monitored=monitored[part])
         self.rep_m = self.rep
@@ -39,11 +42,12 @@ class CopyChunk:
         schedule = "parallel" if wp.get_device(device).is_cuda else None
         self.solver = XPBDSolver(self.rep.model, substeps=substeps, iterations=iterations, schedule=schedule)
         self.meas = XPBDSolver(self.rep_m.model, substeps=1, iterations=1, schedule=schedule)
-        self.st1 = make_state(self.rep.model, 1)
-        self.ctrl1 = Control(wp.array(self._flat(grip0), dtype=wp.vec3, device=device))
-        # one control array for the settle and the servo, so that their steps share one CUDA graph
+        self.st1 = make_state(self.rep.model, self.W)
+        self._hold = self._worlds(self._flat(grip0))
+        self.ctrl1 = Control(wp.array(self._hold, dtype=wp.vec3, device=device))
+        # one control array for the settle, the probe (with worlds) and the servo: their steps share one CUDA graph
         self.step = _GraphStep(self.solver, self.st1, self.ctrl1, dt)
-        self._peak_strain = wp.zeros((1, C), dtype=float, device=device)
+        self._peak_strain = wp.zeros((self.W, C), dtype=float, device=device)
         self._base_order: np.ndarray | None = None
         self._dt = dt
 
@@ -52,17 +56,39 @@ class CopyChunk:
         g = np.asarray(grips)[..., self.c0 : self.c1, :, :]
         return g.reshape(-1, (self.c1 - self.c0) * self.G, 3).astype(np.float32)
 
+    def _worlds(self, flat: np.ndarray) -> np.ndarray:
+        """(1, n, 3) -> (W, n, 3): the same in every world of ``st1``."""
+        return np.ascontiguousarray(np.broadcast_to(flat, (self.W, *flat.shape[1:])))
+
+    def start(self, src: State) -> None:
+        """Every copy (in every world) := world 0 of the base-model state ``src``, the grippers at the copies' grasp."""
+        self.rep.tile(src, self.st1)
+        self.st1.gripper_positions.assign(self._worlds(np.asarray(self.rep.gripper_positions0, np.float32)[None]))
+
     def probe(self, targets: np.ndarray) -> State:
-        """From ``st1``, one control step in each of the W worlds toward gripper targets ``targets`` (W, C_batch, G,
-        3) m; returns the W-world state."""
-        st = make_state(self.rep.model, targets.shape[0])
-        reset_worlds(self.st1, st)
-        self.solver.step(st, st, Control(wp.array(self._flat(targets), dtype=wp.vec3, device=self.device)), self._dt)
+        """From world 0 of ``st1``, one control step in each of the W worlds toward gripper targets ``targets`` (W,
+        C_batch, G, 3) m; returns the W-world state (``st1`` as it was before)."""
+        flat = self._flat(targets)
+        if self.W == 1:
+            st = make_state(self.rep.model, targets.shape[0])
+            reset_worlds(self.st1, st)
+            self.solver.step(st, st, Control(wp.array(flat, dtype=wp.vec3, device=self.device)), self._dt)
+            return st
+        if flat.shape[0] != self.W:
+            raise ValueError(f"{flat.shape[0]} probe worlds for a chunk of {self.W}")
+        before = make_state(self.rep.model, 1)
+        reset_worlds(self.st1, before)  # world 0 before the probe
+        self.ctrl1.gripper_targets.assign(flat)
+        self.step()
+        st = State(positions=wp.clone(self.st1.positions), velocities=wp.clone(self.st1.velocities),
+                   gripper_positions=wp.clone(self.st1.gripper_positions))  # fmt: skip
+        reset_worlds(before, self.st1)
+        self.ctrl1.gripper_targets.assign(self._hold)
         return st
 
     def move(self, grips: np.ndarray) -> None:
-        """One control step of ``st1`` with the grippers going to ``grips`` (C_batch, G, 3) m."""
-        self.ctrl1.gripper_targets.assign(self._flat(grips))
+        """One control step of ``st1`` with the grippers going to ``grips`` (C_batch, G, 3) m (in every world)."""
+        self.ctrl1.gripper_targets.assign(self._worlds(self._flat(grips)))
         self.step()
 
     def fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

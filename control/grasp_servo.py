@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import warp as wp
 
 from control.grasp_batch import CopyChunk, each_chunk
 from control.replicas import CopyGrasp, Replicas, copy_chunks
@@ -35,6 +36,7 @@ from sim.scenes import Scene
 from sim.types import Model, State
 
 STOPS = ("reached", "strain", "jaw", "force", "stalled", "workspace", "steps")
+PROBE_IN_STATE_MAX = 128  # copies x probe worlds up to which a CUDA batch probes in its servo's graph
 REACH_MARGIN = 0.8  # a plan's outcome is taken once every target is within this fraction of the tolerance
 
 
@@ -159,17 +161,18 @@ def run_servo(ctx: ServoContext, cfg: ServoConfig, sets: np.ndarray, goals: np.n
     mon = np.array(monitored)
     jaw_of = np.array(jaws)  # (C, T)
     vol = ctx.masks.volume
-    chunks = [CopyChunk(ctx.sim, ctx.measure, grasps, mon, b, sets, substeps, iterations, ctx.device)
-              for b in copy_chunks(C, ctx.device)]  # fmt: skip
     axes = np.eye(3)[:2] if sc.planar else np.eye(3)
     D = len(axes)
+    Wp = 1 + G * D  # the probe's worlds
+    worlds = Wp if probe_in_state(ctx.device, C * Wp) else 1
+    chunks = [CopyChunk(ctx.sim, ctx.measure, grasps, mon, b, sets, substeps, iterations, ctx.device, worlds=worlds)
+              for b in copy_chunks(C, ctx.device)]  # fmt: skip
     lo, hi = (np.asarray(b, float) for b in sc.workspace)
     setup_s = time.perf_counter() - t0
     add("models_s", setup_s)
 
     for ch in chunks:  # every copy starts from the start state (the plant's), its grippers at its grasp
-        ch.rep.tile(ctx.start, ch.st1)
-        ch.st1.gripper_positions.assign(np.asarray(ch.rep.gripper_positions0, np.float32)[None])
+        ch.start(ctx.start)
 
     def settle(ch: CopyChunk) -> None:  # with gravity each copy settles on its own grasp first
         for _ in range(cfg.settle_steps if ctx.gravity else 0):
@@ -177,7 +180,6 @@ def run_servo(ctx: ServoContext, cfg: ServoConfig, sets: np.ndarray, goals: np.n
 
     each_chunk(chunks, settle, "settle")
     # 1. probe: world 0 holds, world 1 + g * D + a moves gripper g along axis a
-    Wp = 1 + G * D
     targets = np.tile(sets[None], (Wp, 1, 1, 1))  # (W, C, G, 3)
     for g in range(G):
         for a in range(D):
@@ -286,6 +288,13 @@ def run_servo(ctx: ServoContext, cfg: ServoConfig, sets: np.ndarray, goals: np.n
         site_tet=ctx.order[np.array(site_hist)[end, c_idx]], displacement=np.array(g_hist)[end, c_idx] - sets, steps=k,
         timing={"setup_s": setup_s, "total_s": time.perf_counter() - t0, "copies": C, "steps": k},
     )  # fmt: skip
+
+
+def probe_in_state(device: str, copy_worlds: int) -> bool:
+    """Whether a batch holds its probe's worlds in its state (``CopyChunk``, ``worlds``): on CUDA, with at most
+    ``PROBE_IN_STATE_MAX`` copies times worlds (every world steps through the servo; the refined batches, not the
+    first one of 113 sets x 4 worlds)."""
+    return wp.get_device(device).is_cuda and copy_worlds <= PROBE_IN_STATE_MAX
 
 
 def _points(ctx: ServoContext, rep: Replicas, st: State) -> np.ndarray:

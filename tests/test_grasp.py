@@ -93,6 +93,22 @@ def test_with_no_set_predicted_to_reach_the_preselected_grasp_stays_first_unless
     assert sel._keep_preselected([score(6.62), unsafe])[0] is not unsafe
 
 
+def test_a_batch_probing_in_its_servo_state_scores_as_one_probing_apart(sideways, monkeypatch):
+    """The probe's worlds held in the chunk's state (as on CUDA for the refined batches) give the same plans as the
+    probe stepped in a state of its own (world 0 restored after it)."""
+    import control.grasp_servo as grasp_servo
+
+    scene, task, sel, ranked = sideways
+    sets = np.array([s.points for s in ranked[:3]])
+    apart = sel.score(sets)
+    monkeypatch.setattr(grasp_servo, "probe_in_state", lambda device, copy_worlds: True)
+    held = sel.score(sets)
+    for a, b in zip(apart, held, strict=True):
+        np.testing.assert_allclose(b.final_error, a.final_error, atol=1e-7)
+        assert b.peak_strain == pytest.approx(a.peak_strain, abs=1e-7) and b.stop == a.stop
+        np.testing.assert_allclose(b.displacement, a.displacement, atol=1e-7)
+
+
 def test_a_plan_with_the_margin_goes_first_and_without_one_a_second_gripper_is_tried(sideways, monkeypatch):
     """The tiers of ``select``: a set within PREFER_FRACTION of every limit ranks before one only within
     ACCEPT_FRACTION (whatever their scores), and with one gripper and no preferred set, pairs are scored too."""
