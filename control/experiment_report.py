@@ -81,7 +81,7 @@ def _summary(rs: list[RunResult]) -> dict:
 
 def _row(label: str, s: dict) -> str:
     return (
-        f"| {label} | {s['success']}/{s['runs']} ({100 * s['rate']:.0f}%) | {s['it_median']:.0f} / "
+        f"| {label} | {s['success']}/{s['runs']} ({100 * s['rate']:.0f}%) | {s['it_median']:g} / "
         f"{s['it_mean']:.1f} / {s['it_max']:.0f} | {s['err_median']:.2f} / {s['err_max']:.2f} | "
         f"{s['wall_median']:.2f} / {s['wall_max']:.2f} | {s['t_iter']:.3f} | {s['strain_max']:.3f} "
         f"(limit {s['strain_limit']:g}) |"
@@ -145,7 +145,7 @@ def liver_sections(results: dict[str, list[RunResult]], out_dir: Path) -> list[s
             ok = sum(r.success for r in runs)
             med = lambda f, runs=runs: float(np.median([f(r) for r in runs]))
             lines += ["", f"{ok} of {len(runs)} within tolerance; median final error "
-                      f"{med(lambda r: max(r.final_error_mm)):.2f} mm, median {med(lambda r: r.iterations):.0f} "
+                      f"{med(lambda r: max(r.final_error_mm)):.2f} mm, median {med(lambda r: r.iterations):g} "
                       f"iterations ({med(lambda r: r.iterations * r.config.get('dt', 0.1)):.1f} s simulated, "
                       f"{med(lambda r: r.wall_time_s):.1f} s wall); largest plant strain "
                       f"{max(r.peak_strain for r in runs):.3f}, force "
