@@ -25,8 +25,8 @@ class CopyChunk:
     state ``st1`` and its gripper targets ``ctrl1``, and ``step`` (one control step of ``dt`` in place, replayed from a
     CUDA graph on CUDA). ``st1`` is one world, or with ``worlds`` > 1 the probe's worlds too, each a copy of world 0
     but while probing: the probe then replays the servo's graph instead of one step of about 5800 launches from Python
-    at the plant's 10 x 10 (0.2 s on an H100), at the price of stepping every world throughout. World 0 is the
-    servo's."""
+    at the plant's 10 x 10 (a refined batch's settle and probe took 0.30-0.34 s instead of 0.42 s on an H100), at the
+    price of stepping every world throughout. World 0 is the servo's."""
 
     def __init__(self, sim_model: Model, measure_model: Model, grasps: Sequence[CopyGrasp], monitored: np.ndarray,
                  bounds: tuple[int, int], grip0: np.ndarray, substeps: int, iterations: int, device: str,
