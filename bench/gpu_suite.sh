@@ -32,6 +32,8 @@
 #              USER_STUDY_ORACLE, USER_STUDY_S)                                                       -> user_study
 #   user_study_cpu (on request) the same on the coarse liver with the CPU controller, processes of one thread
 #                                                                                                   -> user_study_cpu
+#   user_study_project (on request) the project's runs of the study only (--strategies project: the preselected and
+#              oracle runs use neither the check nor the choice; merge with bench/merge_user_study.py) -> user_study_project
 #
 # Settings (environment): DEVICE (cuda), OUT (/tmp/gpu_suite), RESULTS ($OUT/results), BUDGET_S (560: every step's
 # timeout is cut from what is left of it), COMMIT (default: git's HEAD; give it where the machine's .git is stale),
@@ -244,7 +246,7 @@ step_reach() {
       --device cpu --count 1
   else
     run_step reach_and_choice "The reach check and the grasp choice on user-like tasks, liver-fine" 150 \
-      python3 -m bench.bench_reach --device "$DEVICE" --fine --count 6
+      python3 -m bench.bench_reach --device "$DEVICE" --fine --count 8 --distribution near --batches
   fi
 }
 
@@ -278,6 +280,14 @@ step_user_study_cpu() {  # the coarse liver with the CPU controller, processes o
   local flags="--device cpu --count $n --processes $p ${USER_STUDY_ORACLE:---oracle-singles 10 --oracle-pairs 4}"
   run_step user_study_cpu "The user-like task study, the coarse liver on the CPU ($p processes of one thread per suite)" \
     "${USER_STUDY_S:-480}" env TISSUE_MPPI_CPU_THREADS=1 bash -c "$(study_suites cpu $flags)"
+}
+
+step_user_study_project() {  # the project's runs only, on CUDA the fine liver
+  local n=${USER_STUDY_COUNT:-20} p=${USER_STUDY_PROCESSES:-7} fine=--fine
+  [[ $DEVICE == cpu ]] && n=1 p=1 fine=--no-fine
+  local flags="--device $DEVICE $fine --count $n --processes $p --strategies project"
+  run_step user_study_project "The project's runs of the user-like task study, $DEVICE $fine" "${USER_STUDY_S:-300}" \
+    bash -c "$(study_suites "$DEVICE" $flags)"
 }
 
 # ------------------------------------------------------------------ run them
