@@ -14,11 +14,10 @@ they may be the only evidence that the task can be solved)::
 from __future__ import annotations
 
 import argparse
-import gzip
-import json
 from pathlib import Path
 
 from control.user_study import report_table, summarize, task_lines
+from sim.files import read_jsonl
 
 
 def merged_records(base: list[dict], project: list[dict]) -> list[dict]:
@@ -37,12 +36,6 @@ def merged_records(base: list[dict], project: list[dict]) -> list[dict]:
     return out + [r for r in project if r["group"] == "project"]
 
 
-def _read(path: Path) -> list[dict]:
-    """The records of a runs.jsonl (or runs.jsonl.gz)."""
-    text = gzip.decompress(path.read_bytes()).decode() if path.suffix == ".gz" else path.read_text()
-    return [json.loads(line) for line in text.splitlines() if line.strip()]
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("base", type=Path, help="runs.jsonl(.gz) of the whole study (preselected, project, oracle)")
@@ -50,7 +43,7 @@ def main() -> None:
     p.add_argument("--title", required=True)
     p.add_argument("--out", type=Path, help="write the report here (default: print it)")
     a = p.parse_args()
-    summary = summarize(merged_records(_read(a.base), _read(a.project)))
+    summary = summarize(merged_records(read_jsonl(a.base), read_jsonl(a.project)))
     text = report_table(summary, a.title) + "\n\n" + task_lines(summary) + "\n"
     if a.out:
         a.out.write_text(text)

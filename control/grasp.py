@@ -333,11 +333,9 @@ class GraspSelector:
                     s for s in ranked + two if not s.refined
                 ]
         ranked = self._keep_preselected(ranked)
-        # the refined sets the reach check accepts first, those with the margin before the others (best score first
-        # in each), then the rest as ranked
-        ok = [s for s in ranked if s.refined and s.preferred] + [
-            s for s in ranked if s.refined and s.accepted and not s.preferred
-        ]
+        # the refined sets the reach check accepts first, those with the margin before the others (a stable sort:
+        # best score first in each), then the rest as ranked
+        ok = sorted([s for s in ranked if s.refined and s.accepted], key=lambda s: not s.preferred)
         ranked = ok + [s for s in ranked if all(s is not a for a in ok)]
         self.last_timing = {**self.last_timing, "select_s": time.perf_counter() - t0, "coarse_s": coarse_s,
                             "sets": len(ranked), **self._phases}  # fmt: skip

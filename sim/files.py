@@ -13,6 +13,7 @@ made, and in which a file can actually be created (checked by creating and remov
 from __future__ import annotations
 
 import contextlib
+import gzip
 import json
 import math
 import os
@@ -168,8 +169,11 @@ def append_jsonl(path: str | Path, obj: Any) -> None:
 
 
 def read_jsonl(path: str | Path) -> list[Any]:
-    """The objects of a JSON Lines file; a last line cut short (a killed writer) is ignored."""
-    lines = Path(path).read_text(encoding="utf-8").splitlines()
+    """The objects of a JSON Lines file (gzip-compressed if its name ends in .gz); a last line cut short (a killed
+    writer) is ignored."""
+    path = Path(path)
+    raw = path.read_bytes()
+    lines = (gzip.decompress(raw) if path.suffix == ".gz" else raw).decode("utf-8").splitlines()
     out = []
     for i, line in enumerate(lines):
         if not line.strip():
